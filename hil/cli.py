@@ -1,0 +1,48 @@
+"""`hil` command line: a thin layer over the hil and host libraries.
+
+Each subcommand lives in its own module exposing ``add_parser(subparsers)`` (which
+registers the subcommand and sets ``func``) so this file only lists them.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (module, doc) -- modules are imported lazily so one broken backend does not break `hil sim`.
+SUBCOMMANDS = [
+    "hil.cmd_sim",
+]
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hil", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in SUBCOMMANDS:
+        importlib.import_module(name).add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("hil: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 -- every user error becomes one line
+        from host.errors import UserError
+
+        if isinstance(exc, (UserError, CliError)):
+            print(f"hil: error: {exc}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

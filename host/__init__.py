@@ -1,0 +1,1 @@
+"""Host-side truth: the float reference (plant, controllers, simulation) and the cffi build of the C law."""
