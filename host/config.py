@@ -1,0 +1,223 @@
+"""Load and validate the configuration (plant, gains, rate, limits, envelope).
+
+One TOML file is the single source of truth for the law; see ``host/config/paper.toml``.
+Every problem raises :class:`ConfigError` whose message starts with the dotted field name,
+so a user sees one line such as ``controller.p1: must be a positive odd integer, got 8``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+from host.errors import ConfigError
+
+CONFIG_DIR = Path(__file__).parent / "config"
+DEFAULT_CONFIG = CONFIG_DIR / "paper.toml"
+
+
+@dataclass(frozen=True)
+class Plant:
+    m_w: float
+    m_p: float
+    i_w: float
+    i_p: float
+    r: float
+    l: float
+    g: float
+    c_f: float
+
+
+@dataclass(frozen=True)
+class Gains:
+    alpha1: float
+    alpha2: float
+    beta1: float
+    beta2: float
+    p1: int
+    q1: int
+    p2: int
+    q2: int
+    k1: float
+    k2: float
+    eta: float
+    epsilon: float
+    switching: str = "tanh"
+    e_floor: float = 1e-4
+
+
+@dataclass(frozen=True)
+class Rate:
+    control_hz: float
+    plant_dt: float
+
+    @property
+    def control_dt(self) -> float:
+        return 1.0 / self.control_hz
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.control_dt / self.plant_dt))
+
+
+@dataclass(frozen=True)
+class Limits:
+    torque: float
+    timeout_ms: float = 20.0
+
+
+@dataclass(frozen=True)
+class Envelope:
+    x: float
+    x_err: float
+    xdot: float
+    xddot_d: float
+    theta: float
+    thetadot: float
+    phi: float
+
+
+@dataclass(frozen=True)
+class Config:
+    plant: Plant
+    controller: Gains
+    rate: Rate
+    limits: Limits
+    envelope: Envelope
+    source: str = "<built-in>"
+
+    def replace(self, **sections: Any) -> "Config":
+        """A copy with whole sections or single fields replaced: replace(controller={"beta1": 0})."""
+        new = {}
+        for name, value in sections.items():
+            old = getattr(self, name)
+            if isinstance(value, Mapping):
+                value = dataclasses.replace(old, **value)
+            new[name] = value
+        cfg = dataclasses.replace(self, **new)
+        validate(cfg)
+        return cfg
+
+    def as_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d.pop("source")
+        return d
+
+    def digest(self) -> str:
+        """SHA-256 of the canonical content (not of the file's bytes): stamps generated code."""
+        canon = repr(sorted((k, sorted(v.items())) for k, v in self.as_dict().items()))
+        return hashlib.sha256(canon.encode()).hexdigest()
+
+
+_SECTIONS = {"plant": Plant, "controller": Gains, "rate": Rate, "limits": Limits, "envelope": Envelope}
+
+
+def _build(section: str, cls: type, raw: Any) -> Any:
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{section}: must be a table, got {type(raw).__name__}")
+    known = {f.name: f for f in fields(cls)}
+    for key in raw:
+        if key not in known:
+            raise ConfigError(f"{section}.{key}: unknown field (known: {', '.join(known)})")
+    values = {}
+    for name, f in known.items():
+        if name not in raw:
+            if f.default is not dataclasses.MISSING:
+                continue
+            raise ConfigError(f"{section}.{name}: missing")
+        v = raw[name]
+        want = f.type if isinstance(f.type, str) else f.type.__name__
+        if want == "str":
+            if not isinstance(v, str):
+                raise ConfigError(f"{section}.{name}: must be a string, got {v!r}")
+        elif want == "int":
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ConfigError(f"{section}.{name}: must be an integer, got {v!r}")
+        else:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ConfigError(f"{section}.{name}: must be a number, got {v!r}")
+            v = float(v)
+            if not math.isfinite(v):
+                raise ConfigError(f"{section}.{name}: must be finite, got {v!r}")
+        values[name] = v
+    return cls(**values)
+
+
+def from_mapping(raw: Mapping[str, Any], source: str = "<mapping>") -> Config:
+    """Build and validate a Config from a parsed TOML document."""
+    for key in raw:
+        if key not in _SECTIONS:
+            raise ConfigError(f"{key}: unknown section (known: {', '.join(_SECTIONS)})")
+    parts = {}
+    for name, cls in _SECTIONS.items():
+        if name not in raw:
+            raise ConfigError(f"{name}: missing section")
+        parts[name] = _build(name, cls, raw[name])
+    cfg = Config(**parts, source=source)
+    validate(cfg)
+    return cfg
+
+
+def load_config(path: str | Path | None = None, overrides: Mapping[str, Mapping[str, Any]] | None = None) -> Config:
+    """Read a TOML configuration (default: the paper's) and validate it."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path}: not found") from None
+    except OSError as exc:
+        raise ConfigError(f"config file {path}: cannot read ({exc.strerror})") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path}: not valid TOML ({exc})") from None
+    if overrides:
+        raw = {k: dict(v) for k, v in raw.items()}
+        for sec, vals in overrides.items():
+            raw.setdefault(sec, {}).update(vals)
+    return from_mapping(raw, source=str(path))
+
+
+def _positive(section: str, obj: Any, *names: str, allow_zero: bool = False) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if v < 0 or (v == 0 and not allow_zero):
+            raise ConfigError(f"{section}.{n}: must be {'non-negative' if allow_zero else 'positive'}, got {v!r}")
+
+
+def validate(cfg: Config) -> None:
+    """Check every field; the switching-denominator check over the envelope is in host.model."""
+    p, c, e = cfg.plant, cfg.controller, cfg.envelope
+    _positive("plant", p, "m_w", "m_p", "i_w", "i_p", "r", "l", "g")
+    _positive("plant", p, "c_f", allow_zero=True)
+    _positive("controller", c, "alpha1", "alpha2", "k1", "k2", "eta", "epsilon", "e_floor")
+    # beta = 0 turns the terminal surface into the conventional one (HSMC-SS): allowed.
+    _positive("controller", c, "beta1", "beta2", allow_zero=True)
+    for n in ("p1", "q1", "p2", "q2"):
+        v = getattr(c, n)
+        if v <= 0 or v % 2 == 0:
+            raise ConfigError(f"controller.{n}: must be a positive odd integer, got {v!r}")
+        if v > 99:
+            raise ConfigError(f"controller.{n}: must be at most 99 (fixed-point exponent tables), got {v!r}")
+    if c.switching not in ("tanh", "sign"):
+        raise ConfigError(f"controller.switching: must be 'tanh' or 'sign', got {c.switching!r}")
+    _positive("rate", cfg.rate, "control_hz", "plant_dt")
+    sub = cfg.rate.control_dt / cfg.rate.plant_dt
+    if abs(sub - round(sub)) > 1e-9 or round(sub) < 1:
+        raise ConfigError(
+            f"rate.plant_dt: the control period {cfg.rate.control_dt:g} s must be a whole multiple of it, got {cfg.rate.plant_dt:g} s"
+        )
+    _positive("limits", cfg.limits, "torque", "timeout_ms")
+    _positive("envelope", e, "x", "x_err", "xdot", "xddot_d", "theta", "thetadot", "phi")
+    if e.theta >= math.pi / 2:
+        raise ConfigError(f"envelope.theta: must be below pi/2 (the robot lies on the ground), got {e.theta!r}")
+    if e.phi >= math.pi / 2:
+        raise ConfigError(f"envelope.phi: must be below pi/2, got {e.phi!r}")
+    # Deferred import: host.model depends on this module's dataclasses.
+    from host.model import check_envelope
+
+    check_envelope(cfg)
