@@ -1,0 +1,313 @@
+"""The message schema (codegen/schema/messages.toml) and what is rendered from it.
+
+One source of truth for the CAN/serial messages of docs/interfaces.md section 3:
+``load_schema()`` reads and validates it, ``render_c_header()`` writes ``uprise_proto.h``
+(ids, enums, pack/unpack helpers) and ``render_dbc()`` writes ``uprise.dbc`` (scales from
+the law's Q formats) through cantools, so that candump/cantools users decode the same
+physical values as the harness (hil/codec.py reads the same schema).
+
+``qformats`` is the fixed-point designer's dict ``{signal q key: fraction bits}`` for the
+int32 container, e.g. ``{"x": 20, "xdot": 22, "theta": 28, ..., "tau": 24}``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+from host.errors import UserError
+
+SCHEMA_PATH = Path(__file__).with_name("schema") / "messages.toml"
+TEMPLATE_DIR = Path(__file__).with_name("templates")
+
+#: The Q-format keys of interfaces.md section 3: every one must be in ``qformats``.
+Q_KEYS = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi", "tau")
+
+#: C type -> (size in bytes, signed, struct code little-endian)
+CTYPES = {
+    "uint8_t": (1, False, "B"),
+    "uint16_t": (2, False, "H"),
+    "uint32_t": (4, False, "I"),
+    "int32_t": (4, True, "i"),
+}
+
+
+@dataclass(frozen=True)
+class Signal:
+    name: str
+    offset: int
+    ctype: str
+    q: str | None = None
+    unit: str = ""
+    comment: str = ""
+    enum: str | None = None
+
+    @property
+    def size(self) -> int:
+        return CTYPES[self.ctype][0]
+
+    @property
+    def signed(self) -> bool:
+        return CTYPES[self.ctype][1]
+
+    @property
+    def struct_code(self) -> str:
+        return CTYPES[self.ctype][2]
+
+    @property
+    def raw_min(self) -> int:
+        return -(1 << (8 * self.size - 1)) if self.signed else 0
+
+    @property
+    def raw_max(self) -> int:
+        return (1 << (8 * self.size - 1)) - 1 if self.signed else (1 << (8 * self.size)) - 1
+
+
+@dataclass(frozen=True)
+class Message:
+    id: int
+    name: str
+    sender: str
+    receivers: tuple[str, ...]
+    comment: str
+    signals: tuple[Signal, ...]
+    reserved: tuple[tuple[int, int], ...] = ()
+
+    @property
+    def lname(self) -> str:
+        return self.name.lower()
+
+    def signal(self, name: str) -> Signal:
+        for s in self.signals:
+            if s.name == name:
+                return s
+        raise UserError(f"message {self.name} has no signal {name!r}")
+
+
+@dataclass(frozen=True)
+class Schema:
+    version: int
+    frame_len: int
+    nodes: tuple[str, ...]
+    enums: Mapping[str, Mapping[str, int]]
+    messages: tuple[Message, ...]
+    text_hash: str = field(default="")
+
+    def by_name(self, name: str) -> Message:
+        for m in self.messages:
+            if m.name == name.upper():
+                return m
+        raise UserError(f"no message named {name!r} in the schema")
+
+    def by_id(self, can_id: int) -> Message | None:
+        for m in self.messages:
+            if m.id == can_id:
+                return m
+        return None
+
+
+def load_schema(path: str | Path | None = None) -> Schema:
+    """Read and validate the schema; a bad entry raises UserError naming it."""
+    p = Path(path) if path is not None else SCHEMA_PATH
+    try:
+        raw_text = p.read_bytes()
+        doc = tomllib.loads(raw_text.decode("utf-8"))
+    except FileNotFoundError:
+        raise UserError(f"message schema not found: {p}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"{p}: not valid TOML: {exc}") from None
+    frame_len = int(doc.get("frame_len", 8))
+    nodes = tuple(doc.get("nodes", ("HARNESS", "DUT")))
+    enums = {k: dict(v) for k, v in doc.get("enum", {}).items()}
+    messages: list[Message] = []
+    seen_ids: set[int] = set()
+    for i, m in enumerate(doc.get("message", [])):
+        where = f"{p.name}: message[{i}]"
+        try:
+            mid, name, sender = int(m["id"]), str(m["name"]), str(m["sender"])
+        except KeyError as exc:
+            raise UserError(f"{where}: missing field {exc.args[0]}") from None
+        if mid in seen_ids:
+            raise UserError(f"{where}: duplicate id 0x{mid:03x}")
+        if not 0 <= mid <= 0x7FF:
+            raise UserError(f"{where}: id 0x{mid:x} is not a standard 11-bit id")
+        if sender not in nodes:
+            raise UserError(f"{where}: sender {sender!r} is not one of {nodes}")
+        seen_ids.add(mid)
+        used = [None] * frame_len
+        sigs = []
+        for s in m.get("signals", []):
+            unknown = set(s) - {"name", "offset", "ctype", "q", "unit", "comment", "enum"}
+            if unknown:
+                raise UserError(f"{where}.{s.get('name')}: unknown field(s) {sorted(unknown)}")
+            sig = Signal(**s)
+            if sig.ctype not in CTYPES:
+                raise UserError(f"{where}.{sig.name}: C type {sig.ctype!r} not one of {sorted(CTYPES)}")
+            if sig.q is not None and (sig.q not in Q_KEYS or sig.ctype != "int32_t"):
+                raise UserError(f"{where}.{sig.name}: q must be one of {Q_KEYS} on an int32_t")
+            if sig.enum is not None and sig.enum not in enums:
+                raise UserError(f"{where}.{sig.name}: unknown enum {sig.enum!r}")
+            for b in range(sig.offset, sig.offset + sig.size):
+                if not 0 <= b < frame_len:
+                    raise UserError(f"{where}.{sig.name}: byte {b} outside the {frame_len}-byte frame")
+                if used[b] is not None:
+                    raise UserError(f"{where}.{sig.name}: byte {b} already used by {used[b]}")
+                used[b] = sig.name
+            sigs.append(sig)
+        reserved = tuple((int(a), int(b)) for a, b in m.get("reserved", []))
+        for a, b in reserved:
+            for byte in range(a, b):
+                if not 0 <= byte < frame_len or used[byte] is not None:
+                    raise UserError(f"{where}: reserved byte {byte} overlaps or is outside the frame")
+                used[byte] = "reserved"
+        if None in used:
+            raise UserError(f"{where}: byte {used.index(None)} is neither a signal nor reserved")
+        messages.append(Message(
+            id=mid, name=name, sender=sender,
+            receivers=tuple(n for n in nodes if n != sender),
+            comment=str(m.get("comment", "")), signals=tuple(sigs), reserved=reserved))
+    return Schema(version=int(doc.get("schema_version", 1)), frame_len=frame_len, nodes=nodes,
+                  enums=enums, messages=tuple(messages),
+                  text_hash=hashlib.sha256(raw_text).hexdigest())
+
+
+def check_qformats(schema: Schema, qformats: Mapping[str, int]) -> dict[str, int]:
+    """Validate the designer's Q formats against the schema (fraction bits 0..31 per key)."""
+    needed = {s.q for m in schema.messages for s in m.signals if s.q}
+    missing = sorted(needed - set(qformats))
+    if missing:
+        raise UserError(f"qformats: missing fraction bits for {', '.join(missing)}")
+    out = {}
+    for k in sorted(needed):
+        v = qformats[k]
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 31:
+            raise UserError(f"qformats.{k}: fraction bits must be an int in 0..31, got {v!r}")
+        out[k] = v
+    return out
+
+
+def schema_hash(schema: Schema, qformats: Mapping[str, int]) -> str:
+    """Hash of the schema text and the Q formats: equal hashes mean equal wire formats."""
+    q = check_qformats(schema, qformats)
+    h = hashlib.sha256(schema.text_hash.encode() + json.dumps(q, sort_keys=True).encode())
+    return h.hexdigest()[:16]
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.10g}"
+
+
+def describe_signal(sig: Signal, qformats: Mapping[str, int], schema: Schema) -> str:
+    """One-line scaling/range text (cantools style) used in the header and docs."""
+    last = sig.offset + sig.size - 1
+    where = f"bytes {sig.offset}-{last}" if last != sig.offset else f"byte {sig.offset}"
+    if sig.q:
+        q = qformats[sig.q]
+        lsb = 2.0 ** -q
+        return (f"{where}, {sig.ctype} LE, Q{q}: phys = raw * 2^-{q} [{sig.unit}], "
+                f"range [{_fmt(sig.raw_min * lsb)}, {_fmt(sig.raw_max * lsb)}] {sig.unit}, "
+                f"resolution {lsb:.3g} {sig.unit}")
+    text = f"{where}, {sig.ctype} LE, raw {sig.raw_min}..{sig.raw_max}"
+    if sig.enum:
+        text += " (UPRISE_" + sig.enum.upper() + "_*)"
+    return text
+
+
+def _template_env():
+    import jinja2
+
+    return jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATE_DIR)),
+                              undefined=jinja2.StrictUndefined, keep_trailing_newline=True,
+                              trim_blocks=True, lstrip_blocks=True)
+
+
+def render_c_header_text(schema: Schema, qformats: Mapping[str, int]) -> str:
+    q = check_qformats(schema, qformats)
+    msgs = []
+    for m in schema.messages:
+        sigs = [{
+            "name": s.name, "offset": s.offset, "ctype": s.ctype, "size": s.size,
+            "signed": s.signed, "doc": describe_signal(s, q, schema), "comment": s.comment,
+        } for s in m.signals]
+        reserved = [b for a, e in m.reserved for b in range(a, e)]
+        msgs.append({"id": m.id, "name": m.name, "lname": m.lname, "sender": m.sender,
+                     "comment": m.comment, "signals": sigs, "reserved": reserved})
+    return _template_env().get_template("uprise_proto.h.j2").render(
+        schema=schema, messages=msgs, enums=schema.enums, qformats=q,
+        q_keys=[k for k in Q_KEYS if k in q], hash=schema_hash(schema, q))
+
+
+def render_c_header(schema: Schema, qformats: Mapping[str, int], out_dir: str | Path) -> Path:
+    """Write ``out_dir/uprise_proto.h`` and return its path (byte-identical for equal inputs)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "uprise_proto.h"
+    path.write_text(render_c_header_text(schema, qformats), encoding="utf-8", newline="\n")
+    return path
+
+
+def build_database(schema: Schema, qformats: Mapping[str, int]):
+    """The schema as a cantools Database (factor 2^-q, little-endian, enums as choices)."""
+    from cantools.database.can import Database, Message as CMessage, Node, Signal as CSignal
+    from cantools.database.conversion import BaseConversion
+
+    q = check_qformats(schema, qformats)
+    messages = []
+    for m in schema.messages:
+        sigs = []
+        for s in m.signals:
+            choices = None
+            if s.enum:
+                choices = {v: k for k, v in sorted(schema.enums[s.enum].items(), key=lambda kv: kv[1])}
+            scale = 2.0 ** -q[s.q] if s.q else 1
+            conv = BaseConversion.factory(scale=scale, offset=0, choices=choices)
+            comment = s.comment + ("; " + describe_signal(s, q, schema) if s.q else "")
+            sigs.append(CSignal(
+                name=s.name, start=8 * s.offset, length=8 * s.size, byte_order="little_endian",
+                is_signed=s.signed, conversion=conv,
+                minimum=s.raw_min * scale, maximum=s.raw_max * scale,
+                unit=s.unit or None, comment=comment, receivers=list(m.receivers)))
+        messages.append(CMessage(
+            frame_id=m.id, name=m.name, length=schema.frame_len, signals=sigs,
+            comment=m.comment, senders=[m.sender]))
+    nodes = [Node(n, comment={"HARNESS": "HIL harness (plant simulation)",
+                              "DUT": "device under test running the HSMC-TSS law"}.get(n))
+             for n in schema.nodes]
+    return Database(messages=messages, nodes=nodes, version=f"uprise-{schema_hash(schema, q)}")
+
+
+def render_dbc_text(schema: Schema, qformats: Mapping[str, int]) -> str:
+    return build_database(schema, qformats).as_dbc_string()
+
+
+def render_dbc(schema: Schema, qformats: Mapping[str, int], path: str | Path) -> Path:
+    """Write the DBC (loads in cantools, CANdb++, SavvyCAN) and return its path."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(render_dbc_text(schema, qformats), encoding="utf-8", newline="\n")
+    return p
+
+
+def _main(argv: list[str] | None = None) -> int:
+    """Render both files with Q formats from a JSON dict (for trying the schema by hand)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python3 -m codegen.proto", description=_main.__doc__)
+    ap.add_argument("out_dir")
+    ap.add_argument("--qformats", required=True, help='JSON dict, e.g. \'{"x": 20, ...}\' or @file.json')
+    a = ap.parse_args(argv)
+    text = Path(a.qformats[1:]).read_text() if a.qformats.startswith("@") else a.qformats
+    q = json.loads(text)
+    if "qformats" in q:  # accept a manifest.json too
+        q = q["qformats"]
+    s = load_schema()
+    print(render_c_header(s, q, a.out_dir))
+    print(render_dbc(s, q, Path(a.out_dir) / "uprise.dbc"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

@@ -1,0 +1,231 @@
+"""The schema renders a C header and a DBC that agree, byte for byte, with the Python codec."""
+from __future__ import annotations
+
+import random
+import shutil
+import subprocess
+
+import pytest
+
+from codegen import proto
+from hil.codec import Codec, quantise
+from host.errors import UserError
+
+QF = {"x": 20, "xdot": 22, "theta": 28, "thetadot": 24, "x_d": 20, "xdot_d": 22,
+      "xddot_d": 20, "phi": 28, "tau": 24}
+
+
+@pytest.fixture(scope="module")
+def schema():
+    return proto.load_schema()
+
+
+def vectors(schema, n=12, seed=7):
+    """Raw values per message: the extremes of each type plus random ones."""
+    rnd = random.Random(seed)
+    out = []
+    for m in schema.messages:
+        for i in range(n):
+            vals = {}
+            for s in m.signals:
+                if i == 0:
+                    vals[s.name] = s.raw_min
+                elif i == 1:
+                    vals[s.name] = s.raw_max
+                elif i == 2:
+                    vals[s.name] = -1 if s.signed else 1
+                else:
+                    vals[s.name] = rnd.randint(s.raw_min, s.raw_max)
+            out.append((m, vals))
+    return out
+
+
+def test_schema_matches_interfaces_table(schema):
+    ids = {m.name: m.id for m in schema.messages}
+    assert ids == {"STATE_X": 0x120, "STATE_TH": 0x121, "REF_X": 0x122, "REF_A": 0x123,
+                   "COMMIT": 0x124, "TORQUE": 0x130, "STATUS": 0x131}
+    qsig = {s.name for m in schema.messages for s in m.signals if s.q}
+    assert qsig == set(proto.Q_KEYS)
+    t = schema.by_name("TORQUE")
+    assert [(s.name, s.offset, s.ctype) for s in t.signals] == [
+        ("seq", 0, "uint16_t"), ("flags", 2, "uint8_t"), ("fault", 3, "uint8_t"), ("tau", 4, "int32_t")]
+    assert schema.enums["fault"]["HARDFAULT"] == 8
+
+
+def test_output_is_deterministic(schema, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    proto.render_c_header(schema, QF, a)
+    proto.render_c_header(schema, dict(reversed(list(QF.items()))), b)
+    assert (a / "uprise_proto.h").read_bytes() == (b / "uprise_proto.h").read_bytes()
+    proto.render_dbc(schema, QF, a / "u.dbc")
+    proto.render_dbc(schema, QF, b / "u.dbc")
+    assert (a / "u.dbc").read_bytes() == (b / "u.dbc").read_bytes()
+    other = dict(QF, tau=20)
+    assert proto.render_dbc_text(schema, other) != (a / "u.dbc").read_text()
+
+
+def test_header_names_of_interfaces_section6(schema, tmp_path):
+    text = proto.render_c_header(schema, QF, tmp_path).read_text()
+    for name in ["UPRISE_ID_STATE_X 0x120u", "UPRISE_ID_STATUS 0x131u", "UPRISE_FRAME_LEN 8u",
+                 "UPRISE_FAULT_NONE 0u", "UPRISE_FAULT_HARDFAULT 8u", "UPRISE_CMD_RUN 0u",
+                 "UPRISE_CMD_RESET 1u", "UPRISE_MODE_IDLE 0u", "UPRISE_MODE_RUN 1u",
+                 "UPRISE_MODE_FAULT 2u",
+                 "uprise_unpack_state_x(const uint8_t d[8], int32_t *x, int32_t *xdot)",
+                 "uprise_pack_torque(uint8_t d[8], uint16_t seq, uint8_t flags, uint8_t fault, int32_t tau)"]:
+        assert name in text
+    assert "range [-128, 128] N*m" in text or "range [-128, 127.99999" in text
+
+
+@pytest.mark.parametrize("bad, msg", [
+    ({k: v for k, v in QF.items() if k != "phi"}, "missing fraction bits for phi"),
+    (dict(QF, tau=32), "qformats.tau"),
+    (dict(QF, x=1.5), "qformats.x"),
+])
+def test_bad_qformats_are_one_line_errors(schema, bad, msg):
+    with pytest.raises(UserError, match=msg):
+        proto.render_c_header_text(schema, bad)
+
+
+def test_bad_schema_is_rejected(tmp_path):
+    p = tmp_path / "m.toml"
+    p.write_text('nodes=["HARNESS","DUT"]\n[[message]]\nid=0x120\nname="A"\nsender="HARNESS"\n'
+                 'signals=[{name="a",offset=0,ctype="int32_t"},{name="b",offset=2,ctype="int32_t"}]\n')
+    with pytest.raises(UserError, match="byte 2 already used by a"):
+        proto.load_schema(p)
+    p.write_text('[[message]]\nid=0x120\nname="A"\nsender="HARNESS"\nsignals=[{name="a",offset=0,ctype="int32_t"}]\n')
+    with pytest.raises(UserError, match="byte 4 is neither"):
+        proto.load_schema(p)
+    with pytest.raises(UserError, match="not found"):
+        proto.load_schema(tmp_path / "nope.toml")
+
+
+def _c_program(schema, vecs):
+    lines = ['#include <stdio.h>', '#include <string.h>', '#include "uprise_proto.h"',
+             'static void dump(const char *n, const uint8_t d[8]) {',
+             '  printf("%s", n); for (unsigned i = 0; i < 8u; i++) printf(" %02x", d[i]); printf("\\n"); }',
+             'int main(void) {', '  int bad = 0;', '  uint8_t d[8], e[8];']
+    for i, (m, vals) in enumerate(vecs):
+        args = []
+        for s in m.signals:
+            v = vals[s.name]
+            if s.ctype == "int32_t":
+                lit = "INT32_MIN" if v == s.raw_min else f"{v}"
+            else:
+                lit = f"{v}u"
+            args.append(f"({s.ctype}){lit}")
+        decl = " ".join(f"{s.ctype} v{i}_{s.name};" for s in m.signals)
+        outs = ", ".join(f"&v{i}_{s.name}" for s in m.signals)
+        ins = ", ".join(f"v{i}_{s.name}" for s in m.signals)
+        checks = " || ".join(f"v{i}_{s.name} != {a}" for s, a in zip(m.signals, args))
+        lines += [
+            "  {", f"    {decl}", "    memset(d, 0xAA, 8);",
+            f"    uprise_pack_{m.lname}(d, {', '.join(args)});",
+            f'    dump("{m.name}", d);',
+            f"    uprise_unpack_{m.lname}(d, {outs});",
+            f"    if ({checks}) {{ printf(\"unpack mismatch {i}\\n\"); bad = 1; }}",
+            f"    uprise_pack_{m.lname}(e, {ins});",
+            f"    if (memcmp(d, e, 8) != 0) {{ printf(\"repack mismatch {i}\\n\"); bad = 1; }}",
+            f"    if (!uprise_id_known(UPRISE_ID_{m.name})) bad = 1;",
+            "  }"]
+    lines += ["  if (uprise_id_known(0x7FFu)) bad = 1;", "  return bad;", "}"]
+    return "\n".join(lines) + "\n"
+
+
+@pytest.fixture(scope="module")
+def c_output(schema, tmp_path_factory):
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc not found: cannot compile uprise_proto.h")
+    d = tmp_path_factory.mktemp("proto_c")
+    proto.render_c_header(schema, QF, d)
+    vecs = vectors(schema)
+    (d / "t.c").write_text(_c_program(schema, vecs))
+    cc = subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Wconversion", "-Wsign-conversion",
+                         "-pedantic", "-Werror", "-I", str(d), "-o", str(d / "t"), str(d / "t.c")],
+                        capture_output=True, text=True)
+    assert cc.returncode == 0, cc.stderr
+    run = subprocess.run([str(d / "t")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout
+    rows = []
+    for line in run.stdout.splitlines():
+        name, *hexes = line.split()
+        rows.append((name, bytes(int(h, 16) for h in hexes)))
+    assert len(rows) == len(vecs)
+    return vecs, rows
+
+
+def test_c_header_compiles_and_matches_python_codec(schema, c_output):
+    vecs, rows = c_output
+    codec = Codec(QF, schema)
+    for (m, vals), (name, data) in zip(vecs, rows):
+        assert name == m.name
+        assert codec.unpack(m.name, data) == vals
+        assert codec.pack(m.name, vals) == data
+        for a, b in m.reserved:
+            assert data[a:b] == bytes(b - a)  # reserved bytes zeroed, not left as 0xAA
+
+
+def test_law_q_mismatch_stops_the_c_build(schema, tmp_path):
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc not found")
+    proto.render_c_header(schema, QF, tmp_path)
+    (tmp_path / "m.c").write_text('#define UPRISE_Q_TAU 23\n#include "uprise_proto.h"\nint main(void){return 0;}\n')
+    cc = subprocess.run(["gcc", "-std=c99", "-I", str(tmp_path), "-c", "-o", str(tmp_path / "m.o"),
+                         str(tmp_path / "m.c")], capture_output=True, text=True)
+    assert cc.returncode != 0 and "UPRISE_Q_TAU differs" in cc.stderr
+
+
+def test_dbc_decodes_like_the_codec(schema, c_output, tmp_path):
+    cantools = pytest.importorskip("cantools")
+    path = proto.render_dbc(schema, QF, tmp_path / "uprise.dbc")
+    db = cantools.database.load_file(str(path))
+    codec = Codec(QF, schema)
+    vecs, rows = c_output
+    for (m, vals), (name, data) in zip(vecs, rows):
+        dm = db.get_message_by_frame_id(m.id)
+        assert dm.name == m.name and dm.length == 8
+        got = dm.decode(data, decode_choices=False)
+        want = codec.physical(m.name, vals)
+        assert got == pytest.approx(want, rel=0, abs=0), m.name
+        # and the other way: cantools encodes the physical values to the same bytes
+        assert dm.encode(want, scaling=True, strict=False) == data
+    tau = db.get_message_by_name("TORQUE").get_signal_by_name("tau")
+    assert tau.scale == 2.0 ** -24 and tau.unit == "N*m" and tau.byte_order == "little_endian"
+    fault = db.get_message_by_name("TORQUE").decode(codec.pack("TORQUE", seq=1, flags=0, fault=4, tau=0))["fault"]
+    assert str(fault) == "FALL"
+
+
+def test_quantise_rounds_and_saturates():
+    assert quantise(0.5 / 2**20, 20) == 1          # half away from zero
+    assert quantise(-0.5 / 2**20, 20) == -1
+    assert quantise(0.49 / 2**20, 20) == 0
+    assert quantise(1e9, 20) == 2**31 - 1
+    assert quantise(-1e9, 20) == -2**31
+    assert quantise(float("inf"), 3) == 2**31 - 1
+    with pytest.raises(UserError):
+        quantise(float("nan"), 3)
+
+
+def test_codec_rejects_malformed_frames(schema):
+    codec = Codec(QF, schema)
+    with pytest.raises(UserError, match="7 bytes"):
+        codec.unpack("TORQUE", b"\0" * 7)
+    with pytest.raises(UserError, match="unknown message id 0x555"):
+        codec.unpack(0x555, b"\0" * 8)
+    with pytest.raises(UserError, match="outside uint16_t"):
+        codec.pack("COMMIT", seq=70000, cmd=0)
+    with pytest.raises(UserError, match="missing signal cmd"):
+        codec.pack("COMMIT", seq=1)
+
+
+def test_request_frames_round_trip(schema):
+    codec = Codec(QF, schema)
+    phys = {"x": 0.1, "xdot": -0.2, "theta": 0.03, "thetadot": -0.4, "x_d": 1.0, "xdot_d": 0.5,
+            "xddot_d": 0.0, "phi": 0.1745}
+    raw = codec.quantise_inputs(phys)
+    frames = codec.request_frames(raw, seq=65537, cmd=1)
+    assert [f[0] for f in frames] == [0x120, 0x121, 0x122, 0x123, 0x124]
+    back, seq, cmd = codec.parse_request(frames)
+    assert back == raw and seq == 1 and cmd == 1
+    deq = codec.dequantise_inputs(raw)
+    for k, v in phys.items():
+        assert abs(deq[k] - v) <= 2.0 ** -(QF[k] + 1)
