@@ -353,7 +353,9 @@ def run_uml(cmd: Sequence[str], cwd: str, env: Mapping[str, str], *,
 
     argv = [str(kit.linux), f"mem={mem}", "root=/dev/root", "rootfstype=hostfs",
             "rootflags=/", "ro", f"init={init}", "con=null", "con0=fd:0,fd:1",
-            f"umid=uprise-{run_dir.name}", f"uml_dir={run_dir}/uml", "loglevel=4"]
+            f"umid=uprise-{run_dir.name}", f"uml_dir={run_dir}/uml", "loglevel=4",
+            # The raid6 speed test (for btrfs raid56, never used here) costs ~0.9 s a boot.
+            "initcall_blacklist=raid6_select_algo"]
     cpu = pick_cpu() if cpu is None else cpu
     uml_env = {k: v for k, v in os.environ.items() if k in ("PATH", "HOME", "LANG")}
     uml_env["LD_PRELOAD"] = str(kit.shim)
@@ -361,7 +363,7 @@ def run_uml(cmd: Sequence[str], cwd: str, env: Mapping[str, str], *,
     with open(run_dir / "uml.log", "wb") as log:
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
                                 env=uml_env, cwd=run_dir, start_new_session=True,
-                                preexec_fn=lambda: os.sched_setaffinity(0, {cpu}))
+                                preexec_fn=None if cpu < 0 else lambda: os.sched_setaffinity(0, {cpu}))
     tails = [_Tail(run_dir / "stdout", stdout), _Tail(run_dir / "stderr", stderr)]
     boot_s = None
     try:
@@ -455,7 +457,7 @@ def _configure(p: argparse.ArgumentParser) -> None:
                    help="auto: native vcan0 if the kernel has it, else UML (default)")
     p.add_argument("--mem", default=DEFAULT_MEM, help="guest memory (default %(default)s)")
     p.add_argument("--timeout", type=float, help="kill the guest after this many seconds")
-    p.add_argument("--cpu", type=int, help="host CPU to pin UML to (default: idlest)")
+    p.add_argument("--cpu", type=int, help="host CPU to pin UML to (default: the idlest; -1: do not pin)")
     p.add_argument("--keep", action="store_true", help="keep the per-run folder (logs)")
     p.add_argument("-v", "--verbose", action="store_true", help="print mode and boot time")
     p.add_argument("cmd", nargs=argparse.REMAINDER, help="-- CMD ARGS...")

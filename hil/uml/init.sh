@@ -39,8 +39,9 @@ step $IP link set up lo
 echo "$RMEM" > /proc/sys/net/core/rmem_default
 echo "$RMEM" > /proc/sys/net/core/rmem_max
 
-# Overlay root: writes land in tmpfs, never on the host.
-step $BB mount -t tmpfs -o mode=0755 tmpfs /mnt
+# Overlay root: writes land in tmpfs, never on the host. /tmp is left to the overlay so
+# host files there stay readable; what the guest writes there vanishes with it.
+step $BB mount -t tmpfs -o mode=0755,size=75% tmpfs /mnt
 step $BB mkdir -p /mnt/upper /mnt/work /mnt/root
 step $BB mount -t overlay overlay -o lowerdir=/,upperdir=/mnt/upper,workdir=/mnt/work /mnt/root
 R=/mnt/root
@@ -52,7 +53,6 @@ step $BB mkdir -p $R/dev/pts $R/dev/shm
 step $BB mount -t devpts -o newinstance,ptmxmode=0666,mode=0620 devpts $R/dev/pts
 $BB rm -f $R/dev/ptmx && $BB ln -s pts/ptmx $R/dev/ptmx
 step $BB mount -t tmpfs -o mode=1777 tmpfs $R/dev/shm
-step $BB mount -t tmpfs -o mode=1777 tmpfs $R/tmp
 step $BB mount -t tmpfs -o mode=0755 tmpfs $R/run
 
 # Host folders that receive results (sorted by the host: parents before children).
