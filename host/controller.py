@@ -17,7 +17,7 @@ import numpy as np
 
 from host.config import Config
 from host.errors import UserError
-from host.model import ARRAY, SCALAR, Coeffs, make_nominal_fg, theta_s
+from host.model import ARRAY, SCALAR, Coeffs, make_nominal_fg, make_theta_s
 
 VARIANTS = ("tss", "ss")
 
@@ -29,6 +29,7 @@ def make_law(cfg: Config, variant: str = "tss", lib=SCALAR):
     g = cfg.controller
     k = Coeffs.of(cfg.plant)
     fg = make_nominal_fg(k, lib)
+    ths = make_theta_s(k, lib)
     a1, a2, k1, k2, eta, eps = g.alpha1, g.alpha2, g.k1, g.k2, g.eta, g.epsilon
     b1, b2 = (g.beta1, g.beta2) if variant == "tss" else (0.0, 0.0)
     rho1, rho2 = g.q1 / g.p1, g.q2 / g.p2
@@ -43,7 +44,7 @@ def make_law(cfg: Config, variant: str = "tss", lib=SCALAR):
 
     def law(x, xd, th, thd, x_d, xd_d, xdd_d, phi):
         f1, g1, f2, g2 = fg(th, thd, phi)
-        th_d = theta_s(k, phi, lib)           # theta_d(dot) = theta_d(ddot) = 0: phi is piecewise constant
+        th_d = ths(phi)           # theta_d(dot) = theta_d(ddot) = 0: phi is piecewise constant
         e1, e2 = x - x_d, xd - xd_d
         e3, e4 = th - th_d, thd
         m1, m3 = abs(e1), abs(e3)

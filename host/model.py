@@ -133,6 +133,23 @@ def theta_s(k: Coeffs, phi, lib=SCALAR):
     return lib.asin(k.slope_ratio * lib.sin(phi))
 
 
+def make_theta_s(k: Coeffs, lib=SCALAR):
+    """theta_s(phi) for one plant; the scalar version memoises (terrain has few distinct slopes)."""
+    if lib is not SCALAR:
+        return lambda phi: theta_s(k, phi, lib)
+    memo: dict[float, float] = {}
+
+    def ths(phi: float) -> float:
+        v = memo.get(phi)
+        if v is None:
+            if len(memo) > 4096:
+                memo.clear()
+            v = memo[phi] = theta_s(k, phi)
+        return v
+
+    return ths
+
+
 def switching_denominator(k: Coeffs, k1: float, k2: float, th, phi):
     """k1 g1 + k2 g2 of eq. (32): the law divides by it."""
     b = k.mpl * np.cos(np.asarray(th) + phi)
