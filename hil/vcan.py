@@ -405,6 +405,7 @@ def run(cmd: Sequence[str], cwd: str | None = None, env: Mapping[str, str] | Non
     """Run ``cmd`` where vcan0 works: natively if the kernel can, else in a UML guest.
 
     ``stdout``/``stderr`` are binary sinks (None discards). ``mode``: auto, native, uml.
+    ``uml_kw`` go to :func:`run_uml`; a native run honours only ``timeout``.
     """
     if not cmd:
         raise VcanError("no command given (usage: hil vcan-run [options] -- CMD ARGS...)")
@@ -419,25 +420,42 @@ def run(cmd: Sequence[str], cwd: str | None = None, env: Mapping[str, str] | Non
             raise VcanError("vcan0 is not available in the running kernel "
                             "(try: modprobe vcan; ip link add dev vcan0 type vcan)")
         t0 = time.monotonic()
+        timeout = uml_kw.get("timeout")
         try:
             proc = subprocess.Popen(list(cmd), cwd=cwd, env=env, stdin=subprocess.DEVNULL,
-                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                    start_new_session=True)
         except OSError as exc:
-            raise VcanError(f"cannot run {cmd[0]}: {exc.strerror}") from None
-        _pipe_both(proc, stdout, stderr)
+            # Same answer as the guest's shell gives: 127 not found, 126 not executable.
+            if stderr is not None:
+                stderr.write(f"vcan-run: {cmd[0]}: {exc.strerror}\n".encode())
+                stderr.flush()
+            code = 127 if isinstance(exc, FileNotFoundError) else 126
+            return RunResult(code, "native", None, time.monotonic() - t0)
+        try:
+            finished = _pipe_both(proc, stdout, stderr, None if timeout is None else t0 + timeout)
+        except BaseException:
+            _kill_group(proc)
+            raise
+        if not finished:
+            _kill_group(proc)
+            raise VcanError(f"command timed out after {timeout:g} s")
         return RunResult(proc.wait(), "native", None, time.monotonic() - t0)
     return run_uml(cmd, cwd, env, stdout=stdout, stderr=stderr, **uml_kw)
 
 
-def _pipe_both(proc: subprocess.Popen, stdout, stderr) -> None:
-    """Copy a child's two pipes to the sinks as data arrives."""
+def _pipe_both(proc: subprocess.Popen, stdout, stderr, deadline: float | None) -> bool:
+    """Copy a child's two pipes to the sinks as data arrives; False if the deadline passed."""
     import selectors
 
     sel = selectors.DefaultSelector()
     sel.register(proc.stdout, selectors.EVENT_READ, stdout)
     sel.register(proc.stderr, selectors.EVENT_READ, stderr)
     while sel.get_map():
-        for key, _ in sel.select():
+        wait = None if deadline is None else deadline - time.monotonic()
+        if wait is not None and wait <= 0:
+            return False
+        for key, _ in sel.select(wait):
             data = os.read(key.fd, 65536)
             if not data:
                 sel.unregister(key.fileobj)
@@ -445,6 +463,7 @@ def _pipe_both(proc: subprocess.Popen, stdout, stderr) -> None:
             elif key.data is not None:
                 key.data.write(data)
                 key.data.flush()
+    return True
 
 
 # --------------------------------------------------------------------------- CLI
@@ -467,12 +486,10 @@ def _run_args(args: argparse.Namespace) -> int:
     cmd = list(args.cmd)
     if cmd[:1] == ["--"]:
         cmd = cmd[1:]
-    kw = {}
-    if args.mode != "native":  # the UML knobs mean nothing to a native run
-        kw = dict(rw_dirs=args.rw, mem=args.mem, timeout=args.timeout, cpu=args.cpu,
-                  keep=args.keep)
+    # A native run uses only the timeout; the other knobs shape the UML guest.
     res = run(cmd, args.cwd, mode=args.mode, stdout=sys.stdout.buffer,
-              stderr=sys.stderr.buffer, **kw)
+              stderr=sys.stderr.buffer, rw_dirs=args.rw, mem=args.mem, timeout=args.timeout,
+              cpu=args.cpu, keep=args.keep)
     if args.verbose:
         boot = f", guest ready in {res.boot_s:.2f} s" if res.boot_s is not None else ""
         kept = f", run folder {res.run_dir}" if res.run_dir else ""
