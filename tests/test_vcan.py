@@ -217,3 +217,25 @@ def test_shim_builds_and_is_cached(tmp_path):
     assert first.exists() and first.stat().st_size > 0
     mtime = first.stat().st_mtime_ns
     assert vcan.build_shim(out_dir=tmp_path) == first and first.stat().st_mtime_ns == mtime
+
+
+def test_shim_pads_short_xstate_writes(tmp_path):
+    """The reason the shim exists: a short NT_X86_XSTATE write fails bare, works preloaded."""
+    import platform
+    import shutil
+
+    if platform.machine() != "x86_64" or not shutil.which("gcc"):
+        pytest.skip("needs x86_64 and gcc")
+    exe = tmp_path / "check"
+    subprocess.run(["gcc", "-O1", "-o", str(exe), str(vcan.HERE / "ptrace_shim_check.c")],
+                   check=True, timeout=60)
+    bare = subprocess.run([str(exe)], capture_output=True, text=True, timeout=30)
+    if bare.returncode == 2:
+        pytest.skip(f"ptrace XSAVE check cannot run here: {bare.stdout.strip()}")
+    shim = vcan.build_shim(out_dir=tmp_path)
+    padded = subprocess.run([str(exe)], capture_output=True, text=True, timeout=30,
+                            env=dict(os.environ, LD_PRELOAD=str(shim)))
+    assert padded.returncode == 0, padded.stdout  # the shim hands the kernel its full size
+    if bare.returncode == 0:
+        pytest.skip("this kernel accepts short XSAVE writes: the shim is not needed here")
+    assert bare.returncode == 1, bare.stdout
