@@ -1,0 +1,144 @@
+"""`hil run SCENARIO`: the closed loop against a device under test, every torque checked.
+
+--dut reference  no device: the Python controller answers (a baseline)
+--dut board      the user's device on --link (nothing is started)
+--dut host|qemu  started by hil/dut_host.py / hil/dut_qemu.py, which yield the link to use
+
+Exit status 0 = pass, 1 = a check failed (wrong/stale/late/missing reply, fault), 2 = bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import json
+import sys
+from pathlib import Path
+
+from host.errors import UserError
+
+DUTS = ("host", "qemu", "board", "reference")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("run", help="closed loop against a device under test",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure(p)
+    p.set_defaults(func=run_command)
+    return p
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario name (e.g. paper-stabilize) or TOML path")
+    p.add_argument("--dut", choices=DUTS, default="reference", help="device under test (default: reference)")
+    p.add_argument("--link", help="socketcan:vcan0 | virtual:NAME | serial:PATH[@BAUD] | serial:socket://HOST:PORT")
+    p.add_argument("--fd", action="store_true", help="CAN FD frames on a CAN link")
+    p.add_argument("--law", metavar="DIR", help="generated law folder (manifest.json: Q formats, error bound; cffi build)")
+    p.add_argument("--cffi", choices=("auto", "on", "off"), default="auto",
+                   help="bit-exact check against the cffi build of the law (auto: when --law is given and it builds)")
+    p.add_argument("--tolerance", type=float, help="N*m, float reference check (default: manifest bound or 1e-3)")
+    p.add_argument("--realtime", action="store_true", help="pace steps at the control rate; count missed deadlines")
+    p.add_argument("--deadline-ms", type=float, help="a reply later than this after the step start is late (default: one control period)")
+    p.add_argument("--timeout-ms", type=float, default=250.0, help="no reply within this is a missing reply (default 250)")
+    p.add_argument("--steps", type=int, help="run only the first N steps")
+    p.add_argument("--json", metavar="FILE", help="write the report as JSON")
+    p.add_argument("--log", metavar="FILE", help="log all traffic (.log = candump -L, .asc, .blf, .csv)")
+    p.add_argument("--plot", metavar="DIR", help="write plots of the run")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="progress line on stderr (default: when stderr is a terminal)")
+
+
+@contextlib.contextmanager
+def open_dut(args, codec, controller):
+    """Yield an open Link to the device under test (starting it when --dut host|qemu)."""
+    from hil.links import parse_link
+    from hil.links.reference import ReferenceLink
+
+    if args.dut == "reference":
+        if args.link:
+            raise UserError("--dut reference runs in-process: drop --link")
+        with ReferenceLink(codec, controller, log=args.log) as link:
+            yield link
+        return
+    if args.dut == "board":
+        if not args.link:
+            raise UserError("--dut board needs --link (e.g. socketcan:can0 or serial:/dev/ttyUSB0@115200)")
+        with parse_link(args.link, log=args.log, fd=args.fd) as link:
+            yield link
+        return
+    # host / qemu: a launcher starts the device and tells us where it listens
+    modname = f"hil.dut_{args.dut}"
+    try:
+        mod = importlib.import_module(modname)
+    except ImportError as exc:
+        raise UserError(f"--dut {args.dut}: launcher {modname} not available ({exc}); start the device "
+                        f"yourself and use --dut board --link ...") from None
+    launch = getattr(mod, "launch", None)
+    if launch is None:
+        raise UserError(f"--dut {args.dut}: {modname} has no launch(link=, law_dir=, config=)")
+    with launch(link=args.link, law_dir=args.law, config=controller.cfg) as spec:
+        with parse_link(spec, log=args.log, fd=args.fd) as link:
+            yield link
+
+
+def run_command(args) -> int:
+    from hil.codec import Codec
+    from hil.runner import RunOptions, Runner, load_law, plot_run, summary_lines
+    from host.controller import make_controller
+    from host.scenario import load_scenario
+
+    if args.steps is not None and args.steps <= 0:
+        raise UserError(f"--steps must be positive, got {args.steps}")
+    scenario = load_scenario(args.scenario)
+    want = args.cffi
+    if args.dut == "reference" and want == "auto":
+        want = "off"
+    law, reason = load_law(args.law, want)
+    if args.dut == "reference" and args.cffi == "auto":
+        reason = "reference DUT is the float controller, not the C law"
+    if args.tolerance is not None:
+        tol, tsrc = args.tolerance, "--tolerance"
+    elif law.tolerance is not None:
+        tol, tsrc = law.tolerance, law.source
+    else:
+        from hil.runner import DEFAULT_TOLERANCE
+
+        tol, tsrc = DEFAULT_TOLERANCE, "default (no error bound in a manifest)"
+    opts = RunOptions(steps=args.steps, realtime=args.realtime, reply_timeout=args.timeout_ms / 1e3,
+                      deadline=None if args.deadline_ms is None else args.deadline_ms / 1e3,
+                      tolerance=tol, tolerance_source=tsrc, check_cffi=law.claw is not None,
+                      cffi_reason=reason, progress=args.progress, keep_trace=bool(args.plot))
+    if law.source == "default":
+        print("hil run: no --law given: using the default Q formats; the device must use the same",
+              file=sys.stderr)
+    codec = Codec(law.qformats)
+    controller = make_controller(scenario.config, "tss")
+    with open_dut(args, codec, controller) as link:
+        runner = Runner(scenario, link, law, opts, label=f"{args.dut} {scenario.name}")
+        rep = runner.run()
+    rep["dut"] = args.dut
+    for line in summary_lines(rep):
+        print(line)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
+    if args.plot:
+        for p in plot_run(runner, args.plot):
+            print(f"  plot: {p}")
+    return 0 if rep["pass"] else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Standalone entry until hil/cli.py lists this module."""
+    p = argparse.ArgumentParser(prog="hil run", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure(p)
+    args = p.parse_args(argv)
+    try:
+        return run_command(args)
+    except UserError as exc:
+        print(f"hil: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""In-process "device": the float reference controller answers, quantised to the wire format.
+
+Used by ``hil run --dut reference`` (no hardware, a baseline for comparisons) and by the
+harness tests' fake devices. It is not bit-identical with the C law: only the float
+reference check applies to it.
+"""
+from __future__ import annotations
+
+import collections
+import math
+
+from hil.codec import LAW_INPUTS, Codec
+
+from . import Frame, Link
+
+
+def reference_reply(codec: Codec, controller, raw_inputs: dict, seq: int) -> Frame:
+    """TORQUE for one step: float law on the dequantised inputs, quantised, flags 0/SATURATED."""
+    phys = codec.dequantise_inputs(raw_inputs)
+    tau = float(controller.torque(*(phys[k] for k in LAW_INPUTS)))
+    limit = controller.cfg.limits.torque
+    flags = 1 if abs(tau) >= limit else 0  # UPRISE_FLAG_SATURATED
+    if not math.isfinite(tau):
+        return codec.torque_frame(seq, 0, flags=4, fault=5)  # REJECTED -> ENVELOPE, tau 0
+    return codec.torque_frame(seq, codec.quantise("tau", tau), flags=flags)
+
+
+class ReferenceLink(Link):
+    """A Link whose far end is the Python controller, answering every COMMIT at once."""
+
+    log_channel = "reference"
+
+    def __init__(self, codec: Codec, controller, spec: str = "reference", log: str | None = None):
+        super().__init__(spec, log=log)
+        self.codec, self.controller = codec, controller
+        self._parts: dict[int, dict] = {}
+        self._out: collections.deque[Frame] = collections.deque()
+
+    def _send(self, frames: list[Frame]) -> None:
+        commit = self.codec.ids["COMMIT"]
+        for can_id, data in frames:
+            vals = self.codec.unpack(can_id, data)
+            if can_id != commit:
+                self._parts[can_id] = vals
+                continue
+            raw = {k: v for part in self._parts.values() for k, v in part.items()}
+            self._parts.clear()
+            if any(k not in raw for k in LAW_INPUTS):
+                self._out.append(self.codec.torque_frame(vals["seq"], 0, fault=2))  # INCOMPLETE
+            else:
+                self._out.append(reference_reply(self.codec, self.controller, raw, vals["seq"]))
+
+    def _recv(self, timeout: float | None) -> Frame | None:
+        return self._out.popleft() if self._out else None
