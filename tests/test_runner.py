@@ -1,0 +1,207 @@
+"""The harness must fail when the device misbehaves: fake devices on a python-can virtual bus.
+
+Each fake device is a thread with its own python-can Bus answering real frames; it computes
+the torque with the float controller quantised to the wire format (so it is not bit-identical
+with the C law: these runs switch the cffi check off, and the report must say so).
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+import uuid
+
+import pytest
+
+from hil import cmd_run
+from hil.codec import Codec
+from hil.links import parse_link
+from hil.links.reference import reference_reply
+from hil.runner import DEFAULT_QFORMATS, Law, RunOptions, Runner
+from host.controller import make_controller
+from host.scenario import load_scenario
+
+SCENARIO = "paper-stabilize"
+BAD_STEP = 10
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario(SCENARIO)
+
+
+class FakeDevice(threading.Thread):
+    """A device on virtual:CHANNEL; ``mode`` picks how it misbehaves at step BAD_STEP."""
+
+    def __init__(self, channel: str, mode: str = "ok", cfg=None):
+        super().__init__(daemon=True)
+        self.codec = Codec(DEFAULT_QFORMATS)
+        self.ctl = make_controller(cfg or load_scenario(SCENARIO).config, "tss")
+        self.link = parse_link(f"virtual:{channel}")
+        self.mode = mode
+        self.stop = threading.Event()
+        self.commits = 0
+
+    def run(self):
+        parts = {}
+        try:
+            while not self.stop.is_set():
+                got = self.link.recv(0.02)
+                if got is None:
+                    continue
+                can_id, data = got
+                vals = self.codec.unpack(can_id, data)
+                if can_id != self.codec.ids["COMMIT"]:
+                    parts.update(vals)
+                    continue
+                self.commits += 1
+                step = vals["seq"] - 1
+                reply_id, reply = reference_reply(self.codec, self.ctl, parts, vals["seq"])
+                parts = {}
+                self.answer(step, vals["seq"], reply_id, reply)
+        finally:
+            self.link.close()
+
+    def answer(self, step, seq, reply_id, reply):
+        bad, m = step == BAD_STEP, self.mode
+        if bad and m == "wrong":
+            t = self.codec.unpack(reply_id, reply)
+            t["tau"] += 1 << 18  # 2^18 * 2^-24 = 0.0156 N*m
+            reply = self.codec.pack("TORQUE", t)
+        elif bad and m == "lsb":
+            t = self.codec.unpack(reply_id, reply)
+            t["tau"] += 1        # invisible to the float check, caught bit-exact
+            reply = self.codec.pack("TORQUE", t)
+        elif bad and m == "stale":
+            self.link.send_frames([self.codec.torque_frame(seq - 1, 0)])
+        elif bad and m == "late":
+            time.sleep(0.15)
+        elif m == "silent" and step >= BAD_STEP:
+            return
+        elif bad and m == "malformed":
+            self.link.send_frames([(reply_id, reply[:6]), (0x555, bytes(8))])
+        elif bad and m == "fault":
+            reply = self.codec.pack("TORQUE", seq=seq, flags=0, fault=4, tau=0)
+            self.link.send_frames([(0x131, self.codec.pack("STATUS", fault=4, mode=2, last_seq=seq,
+                                                           rx_frames=0, bad_frames=0))])
+        self.link.send_frames([(reply_id, reply)])
+
+
+def run_cli(tmp_path, mode, *extra, steps=40):
+    ch = "r" + uuid.uuid4().hex[:8]
+    dev = FakeDevice(ch, mode)
+    dev.start()
+    out = tmp_path / f"{mode}.json"
+    try:
+        rc = cmd_run.main([SCENARIO, "--dut", "board", "--link", f"virtual:{ch}", "--steps", str(steps),
+                           "--deadline-ms", "60", "--timeout-ms", "400", "--json", str(out),
+                           "--no-progress", *extra])
+    finally:
+        dev.stop.set()
+        dev.join(2.0)
+    return rc, json.loads(out.read_text())
+
+
+def test_correct_device_passes_and_says_cffi_was_not_checked(tmp_path, capsys):
+    rc, rep = run_cli(tmp_path, "ok", "--log", str(tmp_path / "t.log"))
+    assert rc == 0, rep["failures"]
+    assert rep["pass"] and rep["steps"] == 40 and rep["replies"] == 40
+    assert rep["reference_check"]["max_abs_err"] <= 2 ** -24
+    assert rep["cffi_check"]["enabled"] is False and rep["cffi_check"]["reason"]
+    assert "cffi law: NOT CHECKED" in capsys.readouterr().out
+    assert rep["latency_ms"]["p50"] is not None
+    lines = (tmp_path / "t.log").read_text().splitlines()
+    assert len(lines) == 40 * 6 and lines[4].split()[2].startswith("124#01000100")  # first COMMIT: seq 1, cmd 1
+
+
+@pytest.mark.parametrize("mode, counter", [
+    ("wrong", ("reference_check", "violations")),
+    ("stale", ("stale_seq",)),
+    ("late", ("late_replies",)),
+    ("malformed", ("bad_frames",)),
+    ("fault", ("fault_steps",)),
+])
+def test_misbehaving_device_fails_the_run(tmp_path, mode, counter):
+    rc, rep = run_cli(tmp_path, mode)
+    assert rc == 1 and not rep["pass"]
+    v = rep
+    for k in counter:
+        v = v[k]
+    assert v >= 1, rep["failures"]
+    assert any(e["step"] == BAD_STEP for e in rep["events"]), rep["events"]
+    if mode == "fault":
+        assert rep["faults_seen"] == {"FALL": 2}  # the TORQUE and the STATUS both report it
+
+
+def test_silent_device_is_reported_and_the_run_stops(tmp_path):
+    t0 = time.perf_counter()
+    rc, rep = run_cli(tmp_path, "silent", "--timeout-ms", "30", steps=200)
+    assert rc == 1
+    assert rep["no_reply"] == 20 and rep["aborted"] and rep["steps"] == BAD_STEP + 20
+    assert time.perf_counter() - t0 < 5
+
+
+def test_bit_exact_check_catches_one_lsb(tmp_path, scenario):
+    """A law stand-in with the device's own arithmetic: 1 LSB off passes (a) but fails (b)."""
+    codec = Codec(DEFAULT_QFORMATS)
+    ctl = make_controller(scenario.config, "tss")
+
+    class SameArithmetic:
+        def step(self, raw):
+            t = codec.unpack("TORQUE", reference_reply(codec, ctl, raw, 0)[1])
+            return t["tau"], t["flags"]
+
+    for mode, mismatches in (("ok", 0), ("lsb", 1)):
+        ch = "b" + uuid.uuid4().hex[:8]
+        dev = FakeDevice(ch, mode)
+        dev.start()
+        try:
+            with parse_link(f"virtual:{ch}") as link:
+                law = Law(dict(DEFAULT_QFORMATS), claw=SameArithmetic())
+                rep = Runner(scenario, link, law, RunOptions(steps=30, deadline=0.06, progress=False)).run()
+        finally:
+            dev.stop.set()
+            dev.join(2.0)
+        assert rep["cffi_check"]["enabled"] and rep["cffi_check"]["checked"] == 30
+        assert rep["cffi_check"]["bit_mismatches"] == mismatches
+        assert rep["reference_check"]["violations"] == 0
+        assert rep["pass"] is (mismatches == 0)
+
+
+def test_reference_dut_realtime_pacing(tmp_path):
+    out = tmp_path / "rt.json"
+    t0 = time.perf_counter()
+    rc = cmd_run.main([SCENARIO, "--dut", "reference", "--realtime", "--steps", "200", "--json", str(out),
+                       "--no-progress"])
+    wall = time.perf_counter() - t0
+    rep = json.loads(out.read_text())
+    assert rep["mode"] == "realtime" and rep["steps"] == 200
+    assert wall >= 0.19   # 200 steps at 1 kHz cannot finish faster than 0.2 s
+    assert rep["steps_per_s"] <= 1000 * 1.05
+    assert rc == (0 if rep["missed_deadlines"] == 0 else 1)
+
+
+def test_reference_dut_plot(tmp_path):
+    pytest.importorskip("matplotlib")
+    rc = cmd_run.main([SCENARIO, "--dut", "reference", "--steps", "300", "--plot", str(tmp_path), "--no-progress"])
+    assert rc == 0
+    assert list(tmp_path.glob("hil-run-*.png"))
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["--dut", "board"], "needs --link"),
+    (["--dut", "board", "--link", "nonsense"], "bad link spec"),
+    (["--dut", "board", "--link", "serial:/dev/nope-nope"], "no such device"),
+    (["--law", "/nonexistent-law-dir"], "no manifest.json"),
+    (["--dut", "reference", "--link", "virtual:x"], "drop --link"),
+    (["--steps", "0"], "--steps must be positive"),
+])
+def test_bad_input_is_a_one_line_error(capsys, argv, msg):
+    rc = cmd_run.main([SCENARIO, *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and msg in err
+    assert len([line for line in err.splitlines() if line.startswith("hil: error")]) == 1
+
+
+def test_unknown_scenario_is_a_user_error(capsys):
+    assert cmd_run.main(["no-such-scenario"]) == 2
