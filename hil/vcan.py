@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import hashlib
 import os
 import re
@@ -222,8 +223,30 @@ def resolve_modules(module_dir: Path, names: Iterable[str]) -> list[Path]:
     return [module_dir / m for m in order]
 
 
+def _guests_per_cpu() -> dict[int, int]:
+    """How many running linux.uml guests are pinned to each CPU (helpers not counted)."""
+    procs: dict[int, tuple[int, str]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            if (d / "comm").read_text().strip() != "linux.uml":
+                continue
+            status = (d / "status").read_text()
+        except OSError:
+            continue
+        ppid = int(re.search(r"^PPid:\s*(\d+)", status, re.M).group(1))
+        cpus = re.search(r"^Cpus_allowed_list:\s*(\S+)", status, re.M).group(1)
+        procs[int(d.name)] = (ppid, cpus)
+    count: dict[int, int] = {}
+    for ppid, cpus in procs.values():
+        if ppid not in procs and cpus.isdigit():
+            count[int(cpus)] = count.get(int(cpus), 0) + 1
+    return count
+
+
 def pick_cpu(sample_s: float = 0.03) -> int:
-    """The allowed CPU that was idlest over a short sample (other guests may be pinned)."""
+    """The allowed CPU with the fewest pinned guests, then the idlest over a short sample."""
     allowed = sorted(os.sched_getaffinity(0))
 
     def idle() -> dict[int, int]:
@@ -236,12 +259,24 @@ def pick_cpu(sample_s: float = 0.03) -> int:
         return out
 
     try:
+        guests = _guests_per_cpu()
         a = idle()
         time.sleep(sample_s)
         b = idle()
-        return max(allowed, key=lambda c: (b.get(c, 0) - a.get(c, 0), c))
-    except OSError:
+        return min(allowed, key=lambda c: (guests.get(c, 0), -(b.get(c, 0) - a.get(c, 0)), -c))
+    except (OSError, AttributeError):
         return allowed[-1]
+
+
+def _prune_old_runs(max_age_s: float = 86400) -> None:
+    """Drop per-run folders left by failed guests a day ago or more."""
+    now = time.time()
+    for d in SHARED_DIR.glob("run-*"):
+        try:
+            if now - d.stat().st_mtime > max_age_s:
+                shutil.rmtree(d, ignore_errors=True)
+        except OSError:
+            pass
 
 
 def guest_python_dir() -> str:
@@ -332,8 +367,8 @@ def run_uml(cmd: Sequence[str], cwd: str, env: Mapping[str, str], *,
             timeout: float | None = None, cpu: int | None = None, keep: bool = False,
             install: bool = True) -> RunResult:
     """Boot a UML guest with vcan0 and run ``cmd`` in it; output goes to the sinks."""
+    t0 = time.monotonic()  # boot time includes finding the kit and building the shim
     kit = uml_kit(install=install)
-    t0 = time.monotonic()
     SHARED_DIR.mkdir(parents=True, exist_ok=True)
     try:
         SHARED_DIR.chmod(0o1777)
@@ -356,6 +391,11 @@ def run_uml(cmd: Sequence[str], cwd: str, env: Mapping[str, str], *,
             f"umid=uprise-{run_dir.name}", f"uml_dir={run_dir}/uml", "loglevel=4",
             # The raid6 speed test (for btrfs raid56, never used here) costs ~0.9 s a boot.
             "initcall_blacklist=raid6_select_algo"]
+    _prune_old_runs()
+    # Hold a lock from choosing a CPU until the guest runs, so that guests started at the
+    # same moment see each other and spread over the CPUs.
+    lock = open(SHARED_DIR / ".cpu-lock", "a")
+    fcntl.flock(lock, fcntl.LOCK_EX)
     cpu = pick_cpu() if cpu is None else cpu
     uml_env = {k: v for k, v in os.environ.items() if k in ("PATH", "HOME", "LANG")}
     uml_env["LD_PRELOAD"] = str(kit.shim)
@@ -364,6 +404,7 @@ def run_uml(cmd: Sequence[str], cwd: str, env: Mapping[str, str], *,
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
                                 env=uml_env, cwd=run_dir, start_new_session=True,
                                 preexec_fn=None if cpu < 0 else lambda: os.sched_setaffinity(0, {cpu}))
+    lock.close()
     tails = [_Tail(run_dir / "stdout", stdout), _Tail(run_dir / "stderr", stderr)]
     boot_s = None
     try:
@@ -377,7 +418,9 @@ def run_uml(cmd: Sequence[str], cwd: str, env: Mapping[str, str], *,
                 break
             if timeout is not None and time.monotonic() - t0 > timeout:
                 _kill_group(proc)
-                raise VcanError(f"UML guest timed out after {timeout:g} s (log: {run_dir}/uml.log)")
+                if not keep:  # the command's fault, not the guest's: nothing to debug here
+                    shutil.rmtree(run_dir, ignore_errors=True)
+                raise VcanError(f"UML guest timed out after {timeout:g} s")
             time.sleep(0.02 if boot_s is None else 0.05)
     except BaseException:
         _kill_group(proc)
