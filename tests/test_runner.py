@@ -205,3 +205,18 @@ def test_bad_input_is_a_one_line_error(capsys, argv, msg):
 
 def test_unknown_scenario_is_a_user_error(capsys):
     assert cmd_run.main(["no-such-scenario"]) == 2
+
+
+@pytest.mark.vcan
+def test_closed_loop_over_socketcan_vcan0(tmp_path):
+    """The same harness over a real SocketCAN socket pair (run inside `python3 -m hil.vcan`)."""
+    from hil.bench_hil import bench
+    from host.errors import UserError
+
+    try:
+        parse_link("socketcan:vcan0").close()
+    except UserError as exc:
+        pytest.skip(f"no vcan0 here ({exc}); run: python3 -m hil.vcan -- python3 -m pytest -m vcan")
+    rep = bench("socketcan:vcan0", steps=300)
+    assert rep["pass"], rep["failures"]
+    assert rep["replies"] == 300 and rep["steps_per_s"] > 50

@@ -52,3 +52,46 @@ class ReferenceLink(Link):
 
     def _recv(self, timeout: float | None) -> Frame | None:
         return self._out.popleft() if self._out else None
+
+
+class ReferenceResponder:
+    """Serve a Link as the reference device in a thread (benchmarks, loopback checks).
+
+    Frames are handled exactly as ReferenceLink does; run it on a second Link to the same
+    CAN channel as the harness (a serial link needs a real far end instead).
+    """
+
+    def __init__(self, link: Link, codec: Codec, controller):
+        import threading
+
+        self.link, self.codec, self.controller = link, codec, controller
+        self._inner = ReferenceLink(codec, controller, spec=f"responder:{link.spec}")
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="reference-responder", daemon=True)
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            got = self.link.recv(0.02)
+            if got is None:
+                continue
+            try:
+                self._inner.send_frames([got])
+            except Exception:  # a malformed frame: the harness counts it, we keep serving
+                continue
+            out = []
+            while True:
+                f = self._inner.recv(0)
+                if f is None:
+                    break
+                out.append(f)
+            if out:
+                self.link.send_frames(out)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(2.0)
+        self.link.close()
