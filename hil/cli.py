@@ -9,9 +9,10 @@ import argparse
 import importlib
 import sys
 
-# (module, doc) -- modules are imported lazily so one broken backend does not break `hil sim`.
 SUBCOMMANDS = [
-    "hil.cmd_sim",
+    "hil.cmd_sim",    # hil sim: the float reference alone
+    "hil.cmd_run",    # hil run: closed loop against a device under test
+    "hil.vcan",       # hil vcan-run: a command with a working SocketCAN vcan0
 ]
 
 
@@ -37,8 +38,9 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as exc:  # noqa: BLE001 -- every user error becomes one line
         from host.errors import UserError
+        from hil.vcan import VcanError
 
-        if isinstance(exc, (UserError, CliError)):
+        if isinstance(exc, (UserError, CliError, VcanError)):
             print(f"hil: error: {exc}", file=sys.stderr)
             return 2
         raise
