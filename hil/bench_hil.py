@@ -21,12 +21,13 @@ def bench(link_spec: str, scenario_name: str = "paper-stabilize", steps: int = 2
     from hil.codec import Codec
     from hil.links import parse_link
     from hil.links.reference import ReferenceLink, ReferenceResponder
-    from hil.runner import DEFAULT_QFORMATS, Law, RunOptions, Runner
+    from hil.runner import Law, RunOptions, Runner, default_qformats
     from host.controller import make_controller
     from host.scenario import load_scenario
 
     sc = load_scenario(scenario_name)
-    codec = Codec(DEFAULT_QFORMATS)
+    qf, src = default_qformats(sc.config)
+    codec = Codec(qf)
     ctl = make_controller(sc.config, "tss")
     opts = RunOptions(steps=steps, deadline=1.0, progress=False)
     with contextlib.ExitStack() as stack:
@@ -41,7 +42,7 @@ def bench(link_spec: str, scenario_name: str = "paper-stabilize", steps: int = 2
             if responder:
                 stack.enter_context(ReferenceResponder(parse_link(link_spec, fd=fd), codec, ctl))
             link = stack.enter_context(parse_link(link_spec, fd=fd))
-        rep = Runner(sc, link, Law(dict(DEFAULT_QFORMATS)), opts, label="bench").run()
+        rep = Runner(sc, link, Law(qf, source=src), opts, label="bench").run()
     return rep
 
 

@@ -93,7 +93,7 @@ def run_command(args) -> int:
     want = args.cffi
     if args.dut == "reference" and want == "auto":
         want = "off"
-    law, reason = load_law(args.law, want)
+    law, reason = load_law(args.law, want, scenario.config)
     if args.dut == "reference" and args.cffi == "auto":
         reason = "reference DUT is the float controller, not the C law"
     if args.tolerance is not None:
@@ -108,8 +108,8 @@ def run_command(args) -> int:
                       deadline=None if args.deadline_ms is None else args.deadline_ms / 1e3,
                       tolerance=tol, tolerance_source=tsrc, check_cffi=law.claw is not None,
                       cffi_reason=reason, progress=args.progress, keep_trace=bool(args.plot))
-    if law.source == "default":
-        print("hil run: no --law given: using the default Q formats; the device must use the same",
+    if args.law is None and args.dut != "reference":
+        print(f"hil run: no --law given: Q formats from {law.source}; the device must use the same",
               file=sys.stderr)
     codec = Codec(law.qformats)
     controller = make_controller(scenario.config, "tss")

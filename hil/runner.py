@@ -21,7 +21,7 @@ from hil.codec import LAW_INPUTS, Codec, Status, Torque
 from hil.links import Link
 from host.errors import UserError
 
-#: Used only when no generated law (manifest.json) is given; every side must then agree on it.
+#: Fallback when neither a manifest nor codegen.numeric is available; every side must agree on it.
 DEFAULT_QFORMATS = {"x": 20, "xdot": 22, "theta": 28, "thetadot": 24, "x_d": 20, "xdot_d": 22,
                     "xddot_d": 22, "phi": 28, "tau": 24}
 DEFAULT_TOLERANCE = 1e-3   # N*m, when the manifest gives no error bound
@@ -52,15 +52,28 @@ class Law:
     source: str = "default"
 
 
-def load_law(law_dir: str | None, want_cffi: str = "auto") -> tuple[Law, str]:
+def default_qformats(cfg) -> tuple[dict[str, int], str]:
+    """The wire formats codegen would pick for ``cfg`` (codegen.numeric.wire_formats)."""
+    try:
+        from codegen.numeric import wire_formats
+    except ImportError:
+        return dict(DEFAULT_QFORMATS), "hil.runner.DEFAULT_QFORMATS"
+    return dict(wire_formats(cfg)), "codegen.numeric.wire_formats(config)"
+
+
+def load_law(law_dir: str | None, want_cffi: str = "auto", cfg=None) -> tuple[Law, str]:
     """Q formats and error bound from ``law_dir/manifest.json``, and the cffi build if asked.
 
-    Returns (law, reason the cffi check is off or "").
+    Without ``law_dir`` the formats are those codegen derives from ``cfg``. Returns (law,
+    reason the cffi check is off or "").
     """
     if law_dir is None:
         if want_cffi == "on":
             raise UserError("--cffi on needs --law DIR (the generated law folder)")
-        return Law(dict(DEFAULT_QFORMATS)), "no --law DIR given"
+        if cfg is None:
+            return Law(dict(DEFAULT_QFORMATS), source="hil.runner.DEFAULT_QFORMATS"), "no --law DIR given"
+        q, src = default_qformats(cfg)
+        return Law(q, source=src), "no --law DIR given"
     d = Path(law_dir)
     mpath = d / "manifest.json"
     try:

@@ -17,7 +17,7 @@ from hil import cmd_run
 from hil.codec import Codec
 from hil.links import parse_link
 from hil.links.reference import reference_reply
-from hil.runner import DEFAULT_QFORMATS, Law, RunOptions, Runner
+from hil.runner import Law, RunOptions, Runner, default_qformats
 from host.controller import make_controller
 from host.scenario import load_scenario
 
@@ -35,8 +35,9 @@ class FakeDevice(threading.Thread):
 
     def __init__(self, channel: str, mode: str = "ok", cfg=None):
         super().__init__(daemon=True)
-        self.codec = Codec(DEFAULT_QFORMATS)
-        self.ctl = make_controller(cfg or load_scenario(SCENARIO).config, "tss")
+        cfg = cfg or load_scenario(SCENARIO).config
+        self.codec = Codec(default_qformats(cfg)[0])
+        self.ctl = make_controller(cfg, "tss")
         self.link = parse_link(f"virtual:{channel}")
         self.mode = mode
         self.stop = threading.Event()
@@ -66,7 +67,7 @@ class FakeDevice(threading.Thread):
         bad, m = step == BAD_STEP, self.mode
         if bad and m == "wrong":
             t = self.codec.unpack(reply_id, reply)
-            t["tau"] += 1 << 18  # 2^18 * 2^-24 = 0.0156 N*m
+            t["tau"] += 1 << (self.codec.qformats["tau"] - 6)  # 1/64 N*m
             reply = self.codec.pack("TORQUE", t)
         elif bad and m == "lsb":
             t = self.codec.unpack(reply_id, reply)
@@ -106,7 +107,7 @@ def test_correct_device_passes_and_says_cffi_was_not_checked(tmp_path, capsys):
     rc, rep = run_cli(tmp_path, "ok", "--log", str(tmp_path / "t.log"))
     assert rc == 0, rep["failures"]
     assert rep["pass"] and rep["steps"] == 40 and rep["replies"] == 40
-    assert rep["reference_check"]["max_abs_err"] <= 2 ** -24
+    assert rep["reference_check"]["max_abs_err"] <= 2.0 ** -rep["qformats"]["tau"]
     assert rep["cffi_check"]["enabled"] is False and rep["cffi_check"]["reason"]
     assert "cffi law: NOT CHECKED" in capsys.readouterr().out
     assert rep["latency_ms"]["p50"] is not None
@@ -143,7 +144,8 @@ def test_silent_device_is_reported_and_the_run_stops(tmp_path):
 
 def test_bit_exact_check_catches_one_lsb(tmp_path, scenario):
     """A law stand-in with the device's own arithmetic: 1 LSB off passes (a) but fails (b)."""
-    codec = Codec(DEFAULT_QFORMATS)
+    qf = default_qformats(scenario.config)[0]
+    codec = Codec(qf)
     ctl = make_controller(scenario.config, "tss")
 
     class SameArithmetic:
@@ -157,7 +159,7 @@ def test_bit_exact_check_catches_one_lsb(tmp_path, scenario):
         dev.start()
         try:
             with parse_link(f"virtual:{ch}") as link:
-                law = Law(dict(DEFAULT_QFORMATS), claw=SameArithmetic())
+                law = Law(dict(qf), claw=SameArithmetic())
                 rep = Runner(scenario, link, law, RunOptions(steps=30, deadline=0.06, progress=False)).run()
         finally:
             dev.stop.set()
