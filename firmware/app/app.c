@@ -1,0 +1,201 @@
+#include "app.h"
+#include "uprise_law.h"
+#include "uprise_proto.h"
+
+#define PART_STATE_X  (1u << 0)
+#define PART_STATE_TH (1u << 1)
+#define PART_REF_X    (1u << 2)
+#define PART_REF_A    (1u << 3)
+#define PARTS_ALL     (PART_STATE_X | PART_STATE_TH | PART_REF_X | PART_REF_A)
+#define STATUS_PERIOD_TICKS 100u
+
+typedef struct {
+    uprise_law_in_t in;       /* parts received since the last COMMIT */
+    uint8_t parts;            /* PART_* bitmask */
+    uint8_t latched;          /* FALL / ENVELOPE / OVERFLOW / WATCHDOG / HARDFAULT, or NONE */
+    uint8_t transient;        /* BAD_FRAME / INCOMPLETE / TIMEOUT, or NONE */
+    uint8_t reported;         /* fault code last announced by STATUS */
+    uint8_t had_step;         /* a valid complete step has run (mode leaves IDLE) */
+    uint16_t last_seq;
+    uint16_t rx_frames;
+    uint16_t bad_frames;
+    uint32_t ticks_since_commit;
+    uint32_t status_ticks;
+    int32_t tau_cmd;
+} app_state_t;
+
+static app_state_t g;
+
+uint8_t app_fault(void)
+{
+    return (g.latched != UPRISE_FAULT_NONE) ? g.latched : g.transient;
+}
+
+int32_t app_torque_command(void)
+{
+    return (app_fault() != UPRISE_FAULT_NONE) ? 0 : g.tau_cmd;
+}
+
+static uint8_t app_mode(void)
+{
+    if (app_fault() != UPRISE_FAULT_NONE) {
+        return (uint8_t)UPRISE_MODE_FAULT;
+    }
+    return (uint8_t)((g.had_step != 0u) ? UPRISE_MODE_RUN : UPRISE_MODE_IDLE);
+}
+
+static void send_status(void)
+{
+    uint8_t d[UPRISE_FRAME_LEN];
+    g.reported = app_fault();
+    uprise_pack_status(d, g.reported, app_mode(), g.last_seq, g.rx_frames, g.bad_frames);
+    transport_send(UPRISE_ID_STATUS, d, (uint8_t)UPRISE_FRAME_LEN);
+}
+
+/* STATUS "whenever the fault code changes" (interfaces.md s.3). */
+static void status_if_changed(void)
+{
+    if (app_fault() != g.reported) {
+        send_status();
+    }
+}
+
+static void latch(uint8_t fault)
+{
+    if (g.latched == UPRISE_FAULT_NONE) { /* keep the first cause: it is the one to debug */
+        g.latched = fault;
+    }
+}
+
+void app_init(uint8_t boot_fault)
+{
+    uprise_law_in_t zero = {0, 0, 0, 0, 0, 0, 0, 0};
+    g.in = zero;
+    g.parts = 0u;
+    g.latched = UPRISE_FAULT_NONE;
+    g.transient = UPRISE_FAULT_NONE;
+    g.reported = UPRISE_FAULT_NONE;
+    g.had_step = 0u;
+    g.last_seq = 0u;
+    g.rx_frames = 0u;
+    g.bad_frames = 0u;
+    g.ticks_since_commit = 0u;
+    g.status_ticks = 0u;
+    g.tau_cmd = 0;
+    if (boot_fault == UPRISE_FAULT_WATCHDOG || boot_fault == UPRISE_FAULT_HARDFAULT) {
+        latch(boot_fault);
+    }
+    send_status(); /* announce boot (and any reset cause) at once */
+}
+
+void app_on_bad_frame(void)
+{
+    g.bad_frames++;
+    g.transient = (uint8_t)UPRISE_FAULT_BAD_FRAME;
+    status_if_changed();
+}
+
+static int32_t abs_sat(int32_t v)
+{
+    if (v == INT32_MIN) {
+        return INT32_MAX;
+    }
+    return (v < 0) ? -v : v;
+}
+
+static void run_step(uint16_t seq, uint8_t cmd)
+{
+    uint8_t d[UPRISE_FRAME_LEN];
+    uprise_law_out_t out = {0, 0u};
+    uint8_t flags = 0u;
+
+    g.last_seq = seq;
+    g.ticks_since_commit = 0u;
+    if (g.parts != PARTS_ALL) {
+        g.transient = (uint8_t)UPRISE_FAULT_INCOMPLETE;
+    } else {
+        if (cmd == UPRISE_CMD_RESET) {
+            g.latched = UPRISE_FAULT_NONE;
+        }
+        g.transient = UPRISE_FAULT_NONE;
+        g.had_step = 1u;
+        /* Run the law even when a fault latched: its flags still tell the harness what the
+         * law saw; the torque is forced to zero below. */
+        uprise_law_step(&g.in, &out);
+        flags = (uint8_t)(out.flags & 0xFFu);
+        if (abs_sat(g.in.theta) > (int32_t)UPRISE_THETA_FALL) {
+            latch((uint8_t)UPRISE_FAULT_FALL);
+        } else if ((out.flags & (UPRISE_FLAG_ENVELOPE | UPRISE_FLAG_REJECTED)) != 0u) {
+            latch((uint8_t)UPRISE_FAULT_ENVELOPE);
+        } else if ((out.flags & UPRISE_FLAG_OVERFLOW) != 0u) {
+            latch((uint8_t)UPRISE_FAULT_OVERFLOW);
+        }
+    }
+    g.parts = 0u;
+    uint8_t fault = app_fault();
+    g.tau_cmd = (fault == UPRISE_FAULT_NONE) ? out.tau : 0;
+    uprise_pack_torque(d, seq, flags, fault, g.tau_cmd);
+    transport_send(UPRISE_ID_TORQUE, d, (uint8_t)UPRISE_FRAME_LEN);
+    status_if_changed();
+}
+
+void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
+{
+    if (len != UPRISE_FRAME_LEN) {
+        app_on_bad_frame();
+        return;
+    }
+    switch (id) {
+    case UPRISE_ID_STATE_X:
+        uprise_unpack_state_x(data, &g.in.x, &g.in.xdot);
+        g.parts |= PART_STATE_X;
+        break;
+    case UPRISE_ID_STATE_TH:
+        uprise_unpack_state_th(data, &g.in.theta, &g.in.thetadot);
+        g.parts |= PART_STATE_TH;
+        break;
+    case UPRISE_ID_REF_X:
+        uprise_unpack_ref_x(data, &g.in.x_d, &g.in.xdot_d);
+        g.parts |= PART_REF_X;
+        break;
+    case UPRISE_ID_REF_A:
+        uprise_unpack_ref_a(data, &g.in.xddot_d, &g.in.phi);
+        g.parts |= PART_REF_A;
+        break;
+    case UPRISE_ID_COMMIT: {
+        uint16_t seq = 0u;
+        uint8_t cmd = 0u;
+        uprise_unpack_commit(data, &seq, &cmd);
+        if (cmd != UPRISE_CMD_RUN && cmd != UPRISE_CMD_RESET) {
+            app_on_bad_frame();
+            return;
+        }
+        g.rx_frames++;
+        run_step(seq, cmd);
+        return;
+    }
+    default:
+        app_on_bad_frame();
+        return;
+    }
+    g.rx_frames++;
+}
+
+void app_on_tick(void)
+{
+    if (g.had_step != 0u && g.ticks_since_commit < UPRISE_TIMEOUT_TICKS) {
+        g.ticks_since_commit++;
+        if (g.ticks_since_commit >= UPRISE_TIMEOUT_TICKS) {
+            /* No COMMIT in time: the drive gets zero torque now (app_torque_command()). */
+            g.transient = (uint8_t)UPRISE_FAULT_TIMEOUT;
+            g.tau_cmd = 0;
+        }
+    }
+    g.status_ticks++;
+    if (g.status_ticks >= STATUS_PERIOD_TICKS) {
+        g.status_ticks = 0u;
+        send_status();
+    } else {
+        status_if_changed();
+    }
+}

@@ -1,0 +1,282 @@
+/* uprise-fw-host: the firmware application as a Linux process (docs/interfaces.md s.5).
+ * The same app/ and common/ code as the STM32 image; only the transport and the tick
+ * differ: SocketCAN or a tty/pty instead of bxCAN/USART, a timerfd instead of SysTick. */
+#define _DEFAULT_SOURCE /* cfmakeraw, timerfd; also brings _POSIX_C_SOURCE */
+#define _XOPEN_SOURCE 600 /* posix_openpt, grantpt, unlockpt, ptsname */
+
+#include <errno.h>
+#include <fcntl.h>
+#include <net/if.h>
+#include <poll.h>
+#include <signal.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/ioctl.h>
+#include <sys/socket.h>
+#include <sys/timerfd.h>
+#include <termios.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <linux/can.h>
+#include <linux/can/raw.h>
+
+#include "app.h"
+#include "serlink.h"
+#include "uprise_law.h"
+#include "uprise_proto.h"
+
+#define PROG "uprise-fw-host"
+#define MAX_CATCHUP_TICKS UPRISE_CONTROL_HZ /* after a stall, run at most one second of ticks */
+
+enum link_kind { LINK_NONE, LINK_CAN, LINK_SERIAL };
+
+static enum link_kind g_kind = LINK_NONE;
+static int g_fd = -1;
+static serlink_t g_ser;
+static volatile sig_atomic_t g_stop = 0;
+static unsigned long g_tx_dropped = 0u;
+
+static void die(const char *what, const char *detail)
+{
+    fprintf(stderr, PROG ": error: %s%s%s\n", what, detail ? ": " : "", detail ? detail : "");
+    exit(2);
+}
+
+static void on_signal(int sig)
+{
+    (void)sig;
+    g_stop = 1;
+}
+
+/* Non-blocking write of a whole packet; a full buffer (nobody reading the pty) drops the
+ * packet rather than stalling the control loop. */
+static void link_write(const uint8_t *buf, size_t len)
+{
+    size_t done = 0u;
+    for (int tries = 0; tries < 100 && done < len; tries++) {
+        ssize_t n = write(g_fd, buf + done, len - done);
+        if (n > 0) {
+            done += (size_t)n;
+        } else if (n < 0 && errno != EAGAIN && errno != EINTR) {
+            break;
+        } else {
+            struct pollfd p = {g_fd, POLLOUT, 0};
+            (void)poll(&p, 1, 1);
+        }
+    }
+    if (done < len) {
+        g_tx_dropped++;
+    }
+}
+
+void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
+{
+    if (g_kind == LINK_CAN) {
+        struct can_frame f;
+        memset(&f, 0, sizeof f);
+        f.can_id = id & CAN_SFF_MASK;
+        f.can_dlc = len;
+        memcpy(f.data, data, len);
+        link_write((const uint8_t *)&f, sizeof f);
+    } else if (g_kind == LINK_SERIAL) {
+        (void)serlink_queue(&g_ser, (uint16_t)id, data, len);
+    }
+}
+
+static int open_can(const char *ifname)
+{
+    static const canid_t ids[] = {UPRISE_ID_STATE_X, UPRISE_ID_STATE_TH, UPRISE_ID_REF_X,
+                                  UPRISE_ID_REF_A, UPRISE_ID_COMMIT};
+    struct can_filter filt[sizeof ids / sizeof ids[0]];
+    struct sockaddr_can addr;
+    struct ifreq ifr;
+    int fd = socket(PF_CAN, SOCK_RAW, CAN_RAW);
+    if (fd < 0) {
+        die("cannot open a SocketCAN socket (kernel without CAN?)", strerror(errno));
+    }
+    if (strlen(ifname) >= sizeof ifr.ifr_name) {
+        die("CAN interface name too long", ifname);
+    }
+    memset(&ifr, 0, sizeof ifr);
+    strcpy(ifr.ifr_name, ifname);
+    if (ioctl(fd, SIOCGIFINDEX, &ifr) < 0) {
+        die("no such CAN interface", ifname);
+    }
+    /* Same acceptance as the bxCAN filter banks: exactly our five standard ids, no RTR. */
+    for (size_t i = 0u; i < sizeof ids / sizeof ids[0]; i++) {
+        filt[i].can_id = ids[i];
+        filt[i].can_mask = CAN_SFF_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG;
+    }
+    if (setsockopt(fd, SOL_CAN_RAW, CAN_RAW_FILTER, filt, sizeof filt) < 0) {
+        die("CAN_RAW_FILTER", strerror(errno));
+    }
+    memset(&addr, 0, sizeof addr);
+    addr.can_family = AF_CAN;
+    addr.can_ifindex = ifr.ifr_ifindex;
+    if (bind(fd, (struct sockaddr *)&addr, sizeof addr) < 0) {
+        die("cannot bind to CAN interface", ifname);
+    }
+    (void)fcntl(fd, F_SETFL, fcntl(fd, F_GETFL) | O_NONBLOCK);
+    printf("CAN %s\n", ifname);
+    return fd;
+}
+
+static void set_raw(int fd, const char *what)
+{
+    struct termios t;
+    if (tcgetattr(fd, &t) < 0) {
+        die("not a terminal", what);
+    }
+    cfmakeraw(&t);
+    t.c_cc[VMIN] = 0;
+    t.c_cc[VTIME] = 0;
+    (void)cfsetispeed(&t, B115200);
+    (void)cfsetospeed(&t, B115200);
+    if (tcsetattr(fd, TCSANOW, &t) < 0) {
+        die("cannot set raw mode", what);
+    }
+}
+
+static int open_serial(const char *path)
+{
+    int fd = open(path, O_RDWR | O_NOCTTY | O_NONBLOCK);
+    if (fd < 0) {
+        die("cannot open serial device", path);
+    }
+    set_raw(fd, path);
+    printf("SERIAL %s\n", path);
+    return fd;
+}
+
+static int open_pty(void)
+{
+    int m = posix_openpt(O_RDWR | O_NOCTTY);
+    if (m < 0 || grantpt(m) < 0 || unlockpt(m) < 0) {
+        die("cannot create a pty", strerror(errno));
+    }
+    (void)fcntl(m, F_SETFL, fcntl(m, F_GETFL) | O_NONBLOCK);
+    const char *name = ptsname(m);
+    if (name == NULL) {
+        die("ptsname failed", strerror(errno));
+    }
+    /* Hold the slave open ourselves: the line stays up (no EIO/HUP on the master) while the
+     * harness closes and re-opens it, and raw mode set here is what the harness finds. */
+    int s = open(name, O_RDWR | O_NOCTTY);
+    if (s < 0) {
+        die("cannot open pty slave", name);
+    }
+    set_raw(s, name);
+    printf("PTY %s\n", name);
+    return m;
+}
+
+static void usage(void)
+{
+    die("usage: " PROG " (--can IFACE | --serial PATH | --pty)", NULL);
+}
+
+static void handle_rx(void)
+{
+    if (g_kind == LINK_CAN) {
+        for (int k = 0; k < 64; k++) { /* bounded batch, poll() brings us back */
+            struct can_frame f;
+            ssize_t n = read(g_fd, &f, sizeof f);
+            if (n < 0) {
+                return;
+            }
+            if (n != (ssize_t)sizeof f || (f.can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG)) != 0u ||
+                f.can_dlc > CAN_MAX_DLEN) {
+                app_on_bad_frame();
+                continue;
+            }
+            app_on_frame(f.can_id & CAN_SFF_MASK, f.data, f.can_dlc);
+        }
+    } else {
+        uint8_t buf[256];
+        ssize_t n = read(g_fd, buf, sizeof buf);
+        for (ssize_t i = 0; i < n; i++) {
+            if (serlink_rx_byte(&g_ser, buf[i]) != 0) {
+                serlink_flush(&g_ser); /* one reply packet per request packet */
+            }
+        }
+    }
+}
+
+int main(int argc, char **argv)
+{
+    setvbuf(stdout, NULL, _IOLBF, 0);
+    if (argc == 3 && strcmp(argv[1], "--can") == 0) {
+        g_kind = LINK_CAN;
+        g_fd = open_can(argv[2]);
+    } else if (argc == 3 && strcmp(argv[1], "--serial") == 0) {
+        g_kind = LINK_SERIAL;
+        g_fd = open_serial(argv[2]);
+    } else if (argc == 2 && strcmp(argv[1], "--pty") == 0) {
+        g_kind = LINK_SERIAL;
+        g_fd = open_pty();
+    } else {
+        usage();
+    }
+    serlink_init(&g_ser, link_write);
+
+    struct sigaction sa;
+    memset(&sa, 0, sizeof sa);
+    sa.sa_handler = on_signal; /* no SA_RESTART: poll() returns EINTR and we leave cleanly */
+    (void)sigaction(SIGTERM, &sa, NULL);
+    (void)sigaction(SIGINT, &sa, NULL);
+    signal(SIGPIPE, SIG_IGN);
+
+    int tfd = timerfd_create(CLOCK_MONOTONIC, TFD_NONBLOCK);
+    if (tfd < 0) {
+        die("timerfd_create", strerror(errno));
+    }
+    struct itimerspec its;
+    memset(&its, 0, sizeof its);
+    its.it_interval.tv_nsec = (long)(1000000000u / UPRISE_CONTROL_HZ);
+    its.it_value = its.it_interval;
+    if (timerfd_settime(tfd, 0, &its, NULL) < 0) {
+        die("timerfd_settime", strerror(errno));
+    }
+
+    app_init((uint8_t)UPRISE_FAULT_NONE);
+    serlink_flush(&g_ser);
+
+    while (!g_stop) {
+        struct pollfd p[2] = {{g_fd, POLLIN, 0}, {tfd, POLLIN, 0}};
+        int r = poll(p, 2, 1000);
+        if (r < 0) {
+            if (errno == EINTR) {
+                continue;
+            }
+            die("poll", strerror(errno));
+        }
+        if ((p[0].revents & POLLIN) != 0) {
+            handle_rx();
+        } else if ((p[0].revents & (POLLERR | POLLNVAL)) != 0) {
+            die("link closed", NULL);
+        } else if ((p[0].revents & POLLHUP) != 0) {
+            (void)poll(NULL, 0, 1); /* serial peer gone for now: do not spin */
+        }
+        if ((p[1].revents & POLLIN) != 0) {
+            uint64_t exp = 0u;
+            if (read(tfd, &exp, sizeof exp) == (ssize_t)sizeof exp) {
+                if (exp > MAX_CATCHUP_TICKS) {
+                    exp = MAX_CATCHUP_TICKS;
+                }
+                for (uint64_t k = 0u; k < exp; k++) {
+                    app_on_tick();
+                }
+                serlink_flush(&g_ser);
+            }
+        }
+    }
+    if (g_tx_dropped != 0u) {
+        fprintf(stderr, PROG ": %lu packets dropped (link not read)\n", g_tx_dropped);
+    }
+    close(tfd);
+    close(g_fd);
+    return 0;
+}

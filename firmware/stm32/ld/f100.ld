@@ -1,0 +1,8 @@
+/* STM32F100RB: 128 KiB flash, 8 KiB SRAM (RM0041 s.2.3, datasheet DS6517). */
+MEMORY
+{
+    FLASH (rx)  : ORIGIN = 0x08000000, LENGTH = 128K
+    RAM   (rwx) : ORIGIN = 0x20000000, LENGTH = 8K
+}
+STACK_SIZE = 1024;
+INCLUDE sections.ld

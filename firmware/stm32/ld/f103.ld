@@ -1,0 +1,8 @@
+/* STM32F103x8: 64 KiB flash, 20 KiB SRAM (RM0008 s.3.3, datasheet DS5319). */
+MEMORY
+{
+    FLASH (rx)  : ORIGIN = 0x08000000, LENGTH = 64K
+    RAM   (rwx) : ORIGIN = 0x20000000, LENGTH = 20K
+}
+STACK_SIZE = 1024;
+INCLUDE sections.ld

@@ -1,0 +1,173 @@
+"""Packet helpers for the firmware tests (docs/interfaces.md s.3-4) and the framing tests.
+
+Independent Python implementation of COBS + CRC-16/CCITT-FALSE + records, so the C
+framing in firmware/common/ is checked against a second implementation of the same spec.
+hil/framing.py (another part) implements the same spec for the harness; when it exists the
+test at the bottom cross-checks the two.
+"""
+from __future__ import annotations
+
+import random
+import struct
+
+import pytest
+
+ID_STATE_X, ID_STATE_TH, ID_REF_X, ID_REF_A, ID_COMMIT = 0x120, 0x121, 0x122, 0x123, 0x124
+ID_TORQUE, ID_STATUS = 0x130, 0x131
+FAULT = dict(NONE=0, BAD_FRAME=1, INCOMPLETE=2, TIMEOUT=3, FALL=4, ENVELOPE=5, OVERFLOW=6,
+             WATCHDOG=7, HARDFAULT=8)
+
+
+def crc16(data: bytes) -> int:
+    crc = 0xFFFF
+    for b in data:
+        crc ^= b << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def cobs_encode(data: bytes) -> bytes:
+    out, block = bytearray(), bytearray()
+    for b in data:
+        if b == 0:
+            out += bytes([len(block) + 1]) + block
+            block = bytearray()
+        else:
+            block.append(b)
+            if len(block) == 254:
+                out += b"\xff" + block
+                block = bytearray()
+    out += bytes([len(block) + 1]) + block
+    return bytes(out)
+
+
+def cobs_decode(data: bytes) -> bytes:
+    out, i = bytearray(), 0
+    while i < len(data):
+        code = data[i]
+        if code == 0:
+            raise ValueError("zero in COBS data")
+        blk = data[i + 1:i + code]
+        if len(blk) != code - 1:
+            raise ValueError("COBS block runs past the end")
+        out += blk
+        i += code
+        if code != 0xFF and i < len(data):
+            out.append(0)
+    return bytes(out)
+
+
+def packet(records, corrupt_crc: bool = False) -> bytes:
+    payload = b"".join(struct.pack("<HB", rid, len(d)) + d for rid, d in records)
+    crc = crc16(payload) ^ (0x0001 if corrupt_crc else 0)
+    return cobs_encode(payload + struct.pack("<H", crc)) + b"\x00"
+
+
+def parse_packet(wire: bytes):
+    """wire without the delimiter -> list of (id, data)."""
+    raw = cobs_decode(wire)
+    if len(raw) < 2 or crc16(raw[:-2]) != struct.unpack("<H", raw[-2:])[0]:
+        raise ValueError("bad packet from DUT")
+    p, recs, off = raw[:-2], [], 0
+    while off < len(p):
+        rid, n = struct.unpack_from("<HB", p, off)
+        recs.append((rid, bytes(p[off + 3:off + 3 + n])))
+        off += 3 + n
+    return recs
+
+
+def step_records(seq, state, cmd=0, parts=(0, 1, 2, 3)):
+    """state = (x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi) raw int32s."""
+    ids = (ID_STATE_X, ID_STATE_TH, ID_REF_X, ID_REF_A)
+    recs = [(ids[k], struct.pack("<ii", state[2 * k], state[2 * k + 1])) for k in parts]
+    recs.append((ID_COMMIT, struct.pack("<HBB4x", seq & 0xFFFF, cmd, 0)))
+    return recs
+
+
+def unpack_torque(d):
+    return struct.unpack("<HBBi", d)  # seq, flags, fault, tau
+
+
+def unpack_status(d):
+    return struct.unpack("<BBHHH", d)  # fault, mode, last_seq, rx_frames, bad_frames
+
+
+class PacketReader:
+    """Splits a byte stream (pyserial-like object with read()) into packets."""
+
+    def __init__(self, port):
+        self.port, self.buf = port, bytearray()
+        self.bad = []  # undecodable packets (a partial first packet after connecting is normal)
+
+    def packets(self, timeout_s: float):
+        import time
+        end = time.monotonic() + timeout_s
+        while True:
+            while b"\x00" in self.buf:
+                i = self.buf.index(0)
+                wire, self.buf = bytes(self.buf[:i]), self.buf[i + 1:]
+                if wire:
+                    try:
+                        recs = parse_packet(wire)
+                    except ValueError:
+                        self.bad.append(wire)
+                        continue
+                    yield recs
+            if time.monotonic() > end:
+                return
+            chunk = self.port.read(getattr(self.port, "in_waiting", 0) or 1)
+            if chunk:
+                self.buf += chunk
+
+    def until(self, pred, timeout_s=2.0):
+        """Records until pred(record) is true (inclusive); raises on timeout."""
+        seen = []
+        for recs in self.packets(timeout_s):
+            for r in recs:
+                seen.append(r)
+                if pred(r):
+                    return seen
+        raise TimeoutError(f"no matching record within {timeout_s} s; got {seen[-5:]}")
+
+
+def random_states(n, seed=1):
+    """Mostly plausible states, with envelope-breaking and extreme values mixed in."""
+    rng = random.Random(seed)
+    out = []
+    for _ in range(n):
+        r = rng.random()
+        if r < 0.9:
+            s = [rng.randint(-(1 << 21), 1 << 21) for _ in range(8)]
+        else:
+            s = [rng.choice([0, 1, -1, 2**31 - 1, -2**31, rng.randint(-2**31, 2**31 - 1)]) for _ in range(8)]
+        out.append(tuple(s))
+    return out
+
+
+# ---- tests of the helpers themselves (fast, no tools) ----
+
+def test_crc_check_value():
+    assert crc16(b"123456789") == 0x29B1  # CRC-16/CCITT-FALSE catalogue check value
+
+
+@pytest.mark.parametrize("n", [0, 1, 253, 254, 255, 300])
+def test_cobs_roundtrip(n):
+    rng = random.Random(n)
+    data = bytes(rng.choice([0, 1, 255, rng.randint(0, 255)]) for _ in range(n))
+    enc = cobs_encode(data)
+    assert 0 not in enc
+    assert cobs_decode(enc) == data
+
+
+def test_matches_hil_framing_if_present():
+    framing = pytest.importorskip("hil.framing", reason="hil/framing.py not written yet")
+    recs = step_records(7, (1, -2, 3, -4, 5, -6, 7, -8))
+    enc = getattr(framing, "encode_packet", None) or getattr(framing, "encode", None)
+    if enc is None:
+        pytest.skip("hil.framing has no encode_packet/encode")
+    try:
+        theirs = enc(recs)
+    except TypeError:
+        pytest.skip("hil.framing.encode takes a different argument shape")
+    assert bytes(theirs) == packet(recs)
