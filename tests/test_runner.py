@@ -222,3 +222,49 @@ def test_closed_loop_over_socketcan_vcan0(tmp_path):
     rep = bench("socketcan:vcan0", steps=300)
     assert rep["pass"], rep["failures"]
     assert rep["replies"] == 300 and rep["steps_per_s"] > 50
+
+
+def test_closed_loop_over_a_serial_pty(tmp_path):
+    """Same run over the serial framing: a pty whose far end is the reference device."""
+    import os
+    import select
+    import tty
+
+    from hil import framing
+    from hil.links.reference import ReferenceLink
+
+    sc = load_scenario(SCENARIO)
+    qf = default_qformats(sc.config)[0]
+    codec = Codec(qf)
+    inner = ReferenceLink(codec, make_controller(sc.config, "tss"))
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    stop = threading.Event()
+
+    def serve():
+        dec = framing.StreamDecoder()
+        while not stop.is_set():
+            if not select.select([master], [], [], 0.02)[0]:
+                continue
+            for packet in dec.feed(os.read(master, 4096)):
+                inner.send_frames(packet)
+                out = []
+                while (f := inner.recv(0)) is not None:
+                    out.append(f)
+                os.write(master, framing.encode_packet(out))
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    out = tmp_path / "ser.json"
+    try:
+        rc = cmd_run.main([SCENARIO, "--dut", "board", "--link", f"serial:{os.ttyname(slave)}@921600",
+                           "--steps", "200", "--deadline-ms", "100", "--json", str(out), "--no-progress"])
+    finally:
+        stop.set()
+        t.join(2.0)
+        os.close(master)
+        os.close(slave)
+    rep = json.loads(out.read_text())
+    assert rc == 0, rep["failures"]
+    assert rep["replies"] == 200 and rep["link_stats"]["bad_packets"] == 0
+    assert rep["link_stats"]["rx_packets"] == 200
