@@ -81,6 +81,18 @@ def open_dut(args, codec, controller):
             yield link
 
 
+def _deadline(args) -> float | None:
+    """Seconds, None = one control period. The in-process reference in lockstep has no
+    device timing to check (its only delays are this process's own pauses): no deadline."""
+    if args.deadline_ms is not None:
+        if args.deadline_ms <= 0:
+            raise UserError(f"--deadline-ms must be positive, got {args.deadline_ms}")
+        return args.deadline_ms / 1e3
+    if args.dut == "reference" and not args.realtime:
+        return float("inf")
+    return None
+
+
 def run_command(args) -> int:
     from hil.codec import Codec
     from hil.runner import RunOptions, Runner, load_law, plot_run, summary_lines
@@ -105,7 +117,7 @@ def run_command(args) -> int:
 
         tol, tsrc = DEFAULT_TOLERANCE, "default (no error bound in a manifest)"
     opts = RunOptions(steps=args.steps, realtime=args.realtime, reply_timeout=args.timeout_ms / 1e3,
-                      deadline=None if args.deadline_ms is None else args.deadline_ms / 1e3,
+                      deadline=_deadline(args),
                       tolerance=tol, tolerance_source=tsrc, check_cffi=law.claw is not None,
                       cffi_reason=reason, progress=args.progress, keep_trace=bool(args.plot))
     if args.law is None and args.dut != "reference":

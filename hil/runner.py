@@ -340,7 +340,7 @@ class Runner:
                            "checked": st.bit_checked, "bit_mismatches": st.bit_mismatches},
             "latency_ms": {"p50": pct(50), "p99": pct(99), "max": pct(100),
                            "mean": round(sum(lat) / len(lat) * 1e3, 4) if lat else None},
-            "deadline_ms": self.deadline * 1e3,
+            "deadline_ms": self.deadline * 1e3 if math.isfinite(self.deadline) else None,
             "late_replies": st.late,
             "missed_deadlines": st.missed_deadlines,
             "no_reply": st.no_reply,
@@ -406,7 +406,8 @@ def plot_run(runner: Runner, out_dir: str | Path) -> list[Path]:
     ax[2].axhline(runner.opt.tolerance, color="r", lw=0.8)
     ax[2].set_ylabel("|dtau| [N m]")
     ax[3].plot(t, rows[:, 5] * 1e3, ".", ms=2)
-    ax[3].axhline(runner.deadline * 1e3, color="r", lw=0.8)
+    if math.isfinite(runner.deadline):
+        ax[3].axhline(runner.deadline * 1e3, color="r", lw=0.8)
     ax[3].set_ylabel("latency [ms]")
     ax[3].set_xlabel("t [s]")
     fig.suptitle(f"hil run {runner.scenario.name} over {runner.link.spec}")
