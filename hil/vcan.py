@@ -22,6 +22,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import BinaryIO, Iterable, Mapping, Sequence
@@ -353,6 +354,10 @@ class _Tail:
                 self.sink.flush()
 
 
+def _raise_terminated(signum, frame):
+    raise SystemExit(128 + signum)
+
+
 def _kill_group(proc: subprocess.Popen) -> None:
     try:
         os.killpg(proc.pid, signal.SIGKILL)  # our own session: linux.uml and its helpers
@@ -407,6 +412,11 @@ def run_uml(cmd: Sequence[str], cwd: str, env: Mapping[str, str], *,
     lock.close()
     tails = [_Tail(run_dir / "stdout", stdout), _Tail(run_dir / "stderr", stderr)]
     boot_s = None
+    # A CI job killed with SIGTERM must not leave the guest running: turn it into an
+    # exception so the cleanup below kills the guest's process group.
+    old_term = None
+    if threading.current_thread() is threading.main_thread():
+        old_term = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         while True:
             done = proc.poll() is not None
@@ -422,9 +432,14 @@ def run_uml(cmd: Sequence[str], cwd: str, env: Mapping[str, str], *,
                     shutil.rmtree(run_dir, ignore_errors=True)
                 raise VcanError(f"UML guest timed out after {timeout:g} s")
             time.sleep(0.02 if boot_s is None else 0.05)
-    except BaseException:
+    except BaseException as exc:
         _kill_group(proc)
+        if not keep and not isinstance(exc, VcanError):  # interrupted: nothing to debug
+            shutil.rmtree(run_dir, ignore_errors=True)
         raise
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
     _kill_group(proc)  # reap any helper left behind
     status = run_dir / "status"
     if not status.exists():

@@ -239,3 +239,36 @@ def test_shim_pads_short_xstate_writes(tmp_path):
     if bare.returncode == 0:
         pytest.skip("this kernel accepts short XSAVE writes: the shim is not needed here")
     assert bare.returncode == 1, bare.stdout
+
+
+@pytest.mark.vcan
+def test_sigterm_stops_the_guest(tmp_path):
+    """A CI job killed with SIGTERM must not leave linux.uml running."""
+    import signal
+    import time
+
+    _vcan_or_skip()
+    if vcan.native_vcan(create=False):
+        pytest.skip("vcan0 is native here: no guest to stop")
+    env = dict(os.environ, UPRISE_VCAN_SHARED=str(tmp_path))
+    proc = subprocess.Popen([sys.executable, "-m", "hil.vcan", "--", "sleep", "30"], cwd=REPO,
+                            env=env, stderr=subprocess.PIPE)
+
+    def guests() -> list[int]:
+        found = []
+        for d in Path("/proc").iterdir():
+            try:
+                if d.name.isdigit() and str(tmp_path) in (d / "cmdline").read_text():
+                    found.append(int(d.name))
+            except OSError:
+                pass
+        return [p for p in found if p != proc.pid]
+
+    deadline = time.monotonic() + 20
+    while not list(tmp_path.glob("run-*/ready")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert guests(), "the guest did not start"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(10) == 128 + signal.SIGTERM
+    assert guests() == []
+    assert list(tmp_path.glob("run-*")) == []
