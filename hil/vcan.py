@@ -269,8 +269,8 @@ def pick_cpu(sample_s: float = 0.03) -> int:
         return allowed[-1]
 
 
-def _prune_old_runs(max_age_s: float = 86400) -> None:
-    """Drop per-run folders left by failed guests a day ago or more."""
+def _prune_old_runs(max_age_s: float = 2 * 86400) -> None:
+    """Drop per-run folders left by failed guests two days ago or more."""
     now = time.time()
     for d in SHARED_DIR.glob("run-*"):
         try:
@@ -373,6 +373,13 @@ def run_uml(cmd: Sequence[str], cwd: str, env: Mapping[str, str], *,
             install: bool = True) -> RunResult:
     """Boot a UML guest with vcan0 and run ``cmd`` in it; output goes to the sinks."""
     t0 = time.monotonic()  # boot time includes finding the kit and building the shim
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu is not None and cpu != -1 and cpu not in allowed:
+        raise VcanError(f"--cpu {cpu}: not one of the CPUs this process may use {allowed} (or -1)")
+    if not re.fullmatch(r"[1-9][0-9]*[KMG]?", mem):
+        raise VcanError(f"--mem {mem!r}: expected a size like 2G or 1536M")
+    if timeout is not None and timeout <= 0:
+        raise VcanError(f"--timeout {timeout:g}: must be positive")
     kit = uml_kit(install=install)
     SHARED_DIR.mkdir(parents=True, exist_ok=True)
     try:
@@ -399,17 +406,19 @@ def run_uml(cmd: Sequence[str], cwd: str, env: Mapping[str, str], *,
     _prune_old_runs()
     # Hold a lock from choosing a CPU until the guest runs, so that guests started at the
     # same moment see each other and spread over the CPUs.
-    lock = open(SHARED_DIR / ".cpu-lock", "a")
-    fcntl.flock(lock, fcntl.LOCK_EX)
-    cpu = pick_cpu() if cpu is None else cpu
     uml_env = {k: v for k, v in os.environ.items() if k in ("PATH", "HOME", "LANG")}
     uml_env["LD_PRELOAD"] = str(kit.shim)
     uml_env["TMPDIR"] = "/dev/shm" if os.path.isdir("/dev/shm") else "/tmp"  # guest RAM file
-    with open(run_dir / "uml.log", "wb") as log:
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                                env=uml_env, cwd=run_dir, start_new_session=True,
-                                preexec_fn=None if cpu < 0 else lambda: os.sched_setaffinity(0, {cpu}))
-    lock.close()
+    with open(SHARED_DIR / ".cpu-lock", "a") as lock, open(run_dir / "uml.log", "wb") as log:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        cpu = pick_cpu() if cpu is None else cpu
+        pin = None if cpu < 0 else (lambda: os.sched_setaffinity(0, {cpu}))
+        try:
+            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                                    env=uml_env, cwd=run_dir, start_new_session=True,
+                                    preexec_fn=pin)
+        except OSError as exc:
+            raise VcanError(f"cannot start {kit.linux}: {exc}") from None
     tails = [_Tail(run_dir / "stdout", stdout), _Tail(run_dir / "stderr", stderr)]
     boot_s = None
     # A CI job killed with SIGTERM must not leave the guest running: turn it into an

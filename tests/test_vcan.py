@@ -272,3 +272,16 @@ def test_sigterm_stops_the_guest(tmp_path):
     assert proc.wait(10) == 128 + signal.SIGTERM
     assert guests() == []
     assert list(tmp_path.glob("run-*")) == []
+
+
+@pytest.mark.parametrize("opts, message", [
+    (["--cpu", "4096"], "--cpu 4096: not one of the CPUs"),
+    (["--mem", "lots"], "--mem 'lots': expected a size"),
+    (["--timeout", "0"], "--timeout 0: must be positive"),
+])
+def test_bad_guest_options_are_one_line_errors(opts, message, capsys):
+    if vcan.native_vcan(create=False):
+        pytest.skip("vcan0 is native here: guest options are not checked")
+    assert vcan.main(opts + ["--mode", "uml", "--", "true"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err

@@ -35,6 +35,7 @@ done < "$RUN/modules.txt"
 step $IP link add dev vcan0 type vcan
 step $IP link set up vcan0
 step $IP link set up lo
+$BB hostname uprise-uml
 # vcan has no flow control: deep socket queues keep bursts from being dropped.
 echo "$RMEM" > /proc/sys/net/core/rmem_default
 echo "$RMEM" > /proc/sys/net/core/rmem_max
