@@ -1,0 +1,337 @@
+"""Function approximations for the generated law, with their worst-case errors.
+
+Every decision about an approximation (degree, segment count, coefficient formats) is made
+here; the C templates only lay the chosen numbers out. Polynomials are Chebyshev
+interpolants (near-minimax), converted to monomials, quantised, and their error measured
+densely against numpy in float64 (``poly_error``). The table-driven helpers (|e|^gamma,
+tanh, 1/D) have bit-exact integer models here (``PowSpec.eval`` etc.): the stated error is
+the maximum over a dense sweep of that model, and the tests check the C against numpy.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+INT32_MAX = (1 << 31) - 1
+MARGIN = 64            # LSBs of head room kept below INT32_MAX by every format choice
+
+
+def fit_q(mag: float, cap: int = 60) -> int:
+    """Largest fraction-bit count with mag * 2^q + MARGIN <= INT32_MAX (mag >= 0)."""
+    if mag <= 0:
+        return cap
+    q = math.floor(math.log2((INT32_MAX - MARGIN) / mag))
+    while mag * 2.0 ** q + MARGIN > INT32_MAX:
+        q -= 1
+    return min(q, cap)
+
+
+def cheb_poly(f, lo: float, hi: float, deg: int, parity: str | None = None) -> np.ndarray:
+    """Monomial coefficients (low to high, in x) of the Chebyshev interpolant of f on [lo, hi]."""
+    n = deg + 1
+    k = np.arange(n)
+    t = np.cos(np.pi * (k + 0.5) / n)
+    mid, half = (hi + lo) / 2, (hi - lo) / 2
+    xs = mid + half * t
+    c = np.polynomial.chebyshev.chebfit(t, f(xs), deg)
+    # Convert chebyshev in t = (x - mid)/half to monomials in x.
+    p_t = np.polynomial.chebyshev.cheb2poly(c)
+    poly = np.polynomial.Polynomial(p_t, domain=[lo, hi], window=[-1, 1]).convert()
+    coef = np.array(poly.coef, dtype=float)
+    coef = np.pad(coef, (0, n - len(coef)))
+    if parity == "odd":
+        coef[0::2] = 0.0
+    elif parity == "even":
+        coef[1::2] = 0.0
+    return coef
+
+
+def poly_eval(coef, x):
+    y = np.zeros_like(np.asarray(x, dtype=float))
+    for c in coef[::-1]:
+        y = y * x + c
+    return y
+
+
+@dataclass(frozen=True)
+class PolySpec:
+    """An odd or even polynomial in x (Horner in x^2), used through the fixed-point IR."""
+
+    name: str
+    what: str            # text for the docs, e.g. "sin(psi)"
+    lo: float
+    hi: float
+    parity: str          # "odd" | "even"
+    coef: tuple[float, ...]  # coefficients of x^0, x^1, ... (zeros for the other parity)
+    approx_err: float    # max |poly - f| over [lo, hi], float64, dense
+    f_lo: float
+    f_hi: float
+
+    @property
+    def degree(self) -> int:
+        return len(self.coef) - 1
+
+    @property
+    def terms(self) -> tuple[float, ...]:
+        """Coefficients of (x^2)^k (odd: times x)."""
+        start = 1 if self.parity == "odd" else 0
+        return tuple(self.coef[start::2])
+
+
+def design_poly(name: str, what: str, f, lo: float, hi: float, parity: str, target: float,
+                max_deg: int = 21) -> PolySpec:
+    """Smallest-degree odd/even Chebyshev polynomial with dense max error <= target."""
+    xs = np.linspace(lo, hi, 20001)
+    fx = f(xs)
+    start = 1 if parity == "odd" else 0
+    for deg in range(start + 2, max_deg + 1, 2):
+        coef = cheb_poly(f, lo, hi, deg, parity)
+        err = float(np.max(np.abs(poly_eval(coef, xs) - fx)))
+        if err <= target:
+            fl, fh = float(fx.min()), float(fx.max())
+            return PolySpec(name, what, lo, hi, parity, tuple(float(c) for c in coef), err, fl, fh)
+    raise ValueError(f"{what}: no polynomial up to degree {max_deg} reaches {target:g}")
+
+
+def _rshift_round(p, s):
+    """Round-half-away-from-zero arithmetic right shift on numpy int64 (or Python ints)."""
+    if s <= 0:
+        return p * (1 << -s)
+    h = 1 << (s - 1)
+    return (p + h + (p >> 63 if isinstance(p, np.ndarray) else (-1 if p < 0 else 0))) >> s
+
+
+def _rshift_round_pos(p, s):
+    """Round-half-up right shift (operand known >= 0)."""
+    return (p + (1 << (s - 1))) >> s
+
+
+# ----------------------------------------------------------------------------------------
+# |u|^gamma: normalise by the leading one, segmented polynomial for the mantissa, a table
+# of 2^(E gamma) per exponent.
+
+@dataclass
+class PowSpec:
+    name: str
+    gamma: float
+    gamma_text: str
+    q_in: int
+    raw_min: int          # smallest positive input raw value that can reach it (>= 1)
+    raw_max: int
+    q_out: int
+    seg_bits: int         # 2^seg_bits segments of [1, 2)
+    degree: int
+    q_c: int              # common format of the Horner coefficients/partial sums
+    coef: list[list[int]] = field(default_factory=list)   # [segment][power] raw, Q q_c
+    p_min: int = 0
+    p_max: int = 0
+    tmant: list[int] = field(default_factory=list)         # Q30 mantissas of 2^((p-q_in) gamma)
+    tshift: list[int] = field(default_factory=list)
+    approx_err: float = 0.0        # max abs error of the integer model vs float64 (dense)
+    rel_err: float = 0.0
+    zero_is_zero: bool = True      # gamma > 0: 0^gamma = 0
+
+    def eval(self, u: np.ndarray) -> np.ndarray:
+        """Bit-exact model of the generated C (u: int64 array of raw inputs)."""
+        u = np.asarray(u, dtype=np.int64)
+        out = np.zeros_like(u)
+        nz = u > 0
+        v = u[nz]
+        p = np.floor(np.log2(v.astype(np.float64))).astype(np.int64)
+        # exact msb: fix float rounding near powers of two
+        p = np.where((np.int64(1) << p) > v, p - 1, p)
+        p = np.where((np.int64(1) << (p + 1)) <= v, p + 1, p)
+        m = (v << (30 - p))                       # Q30 in [2^30, 2^31)
+        seg = (m >> (30 - self.seg_bits)) & ((1 << self.seg_bits) - 1)
+        z = m - (np.int64(1) << 30) - (seg << (30 - self.seg_bits))
+        coef = np.array(self.coef, dtype=np.int64)
+        y = coef[seg, self.degree]
+        for k in range(self.degree - 1, -1, -1):
+            y = coef[seg, k] + _rshift_round(z * y, 30)
+        pc = np.clip(p, self.p_min, self.p_max) - self.p_min
+        tm = np.array(self.tmant, dtype=np.int64)[pc]
+        ts = np.array(self.tshift, dtype=np.int64)[pc]
+        prod = y * tm
+        res = (prod + (np.int64(1) << (ts - 1))) >> ts
+        out[nz] = res
+        return out
+
+
+def design_pow(name: str, gamma: float, gamma_text: str, q_in: int, raw_min: int, raw_max: int,
+               rel_target: float = 2.0 ** -24) -> PowSpec:
+    """|u|^gamma for raw u in [raw_min, raw_max] (Q q_in), 0 for u = 0 when gamma > 0."""
+    assert raw_min >= 1 and raw_max >= raw_min
+    fmax = max((raw_min / 2.0 ** q_in) ** gamma, (raw_max / 2.0 ** q_in) ** gamma)
+    q_out = fit_q(fmax * (1 + 1e-6), cap=60)
+    best = None
+    for degree in range(2, 8):
+        for seg_bits in range(0, 6):
+            n = 1 << seg_bits
+            errs = []
+            for i in range(n):
+                a = 1 + i / n
+                coef = cheb_poly(lambda z: (a + z) ** gamma, 0.0, 1.0 / n, degree)
+                zs = np.linspace(0, 1.0 / n, 801)
+                errs.append(np.max(np.abs(poly_eval(coef, zs) - (a + zs) ** gamma) / (a + zs) ** gamma))
+            if max(errs) <= rel_target / 4:
+                best = (degree, seg_bits)
+                break
+        if best:
+            break
+    if best is None:
+        raise ValueError(f"{name}: no segmented polynomial reaches {rel_target:g}")
+    degree, seg_bits = best
+    n = 1 << seg_bits
+    fl = [cheb_poly(lambda z, a=1 + i / n: (a + z) ** gamma, 0.0, 1.0 / n, degree) for i in range(n)]
+    # Horner partial sums are bounded by sum |c_k| z^k <= max over the segment (+ slack).
+    mags = [sum(abs(c) * (1.0 / n) ** k for k, c in enumerate(cs)) for cs in fl]
+    q_c = fit_q(max(mags + [float(np.max(np.abs(np.array(fl))))]) * 1.01, cap=30)
+    coef = [[int(round(c * 2.0 ** q_c)) for c in cs] for cs in fl]
+    p_min = raw_min.bit_length() - 1
+    p_max = raw_max.bit_length() - 1
+    tmant, tshift = [], []
+    for p in range(p_min, p_max + 1):
+        e = (p - q_in) * gamma
+        k = math.floor(e)
+        t = 2.0 ** (e - k)
+        tm = int(round(t * 2.0 ** 30))
+        if tm >= 1 << 31:
+            tm, k = tm >> 1, k + 1
+        sh = q_c + 30 - q_out - k
+        if sh < 1:
+            raise ValueError(f"{name}: output format Q{q_out} too fine at exponent {p}")
+        tmant.append(tm)
+        tshift.append(min(sh, 63))
+    spec = PowSpec(name, gamma, gamma_text, q_in, raw_min, raw_max, q_out, seg_bits, degree, q_c,
+                   coef, p_min, p_max, tmant, tshift, zero_is_zero=gamma > 0)
+    # Dense sweep: every exponent, 4096 mantissas each + both ends of the range.
+    us = []
+    for p in range(p_min, p_max + 1):
+        lo, hi = max(1 << p, raw_min), min((1 << (p + 1)) - 1, raw_max)
+        us.append(np.unique(np.linspace(lo, hi, min(4097, hi - lo + 1)).astype(np.int64)))
+    u = np.concatenate(us)
+    got = spec.eval(u) / 2.0 ** q_out
+    want = (u / 2.0 ** q_in) ** gamma
+    err = np.abs(got - want)
+    spec.approx_err = float(err.max()) + 2.0 ** -q_out      # + 1 LSB for unsampled points
+    spec.rel_err = float(np.max(err / want))
+    return spec
+
+
+# ----------------------------------------------------------------------------------------
+# tanh: |S| in uniform segments of width 2^-w up to a saturation point, local polynomials.
+
+@dataclass
+class TanhSpec:
+    name: str
+    q_in: int
+    q_out: int
+    w: int                # segment width 2^-w (real units)
+    degree: int
+    nseg: int
+    q_c: int
+    coef: list[list[int]] = field(default_factory=list)
+    sat_raw: int = 0      # |S| raw >= sat_raw -> +-1
+    approx_err: float = 0.0
+
+    @property
+    def seg_shift(self) -> int:
+        return self.q_in - self.w
+
+    def eval(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.int64)
+        a = np.abs(s)
+        one = np.int64(1) << self.q_out
+        sat = a >= self.sat_raw
+        ac = np.where(sat, 0, a)
+        seg = ac >> self.seg_shift
+        z = ac - (seg << self.seg_shift)
+        coef = np.array(self.coef, dtype=np.int64)
+        y = coef[seg, self.degree]
+        for k in range(self.degree - 1, -1, -1):
+            y = coef[seg, k] + _rshift_round(z * y, self.q_in)
+        y = np.where(sat, one, y)
+        return np.where(s < 0, -y, y)
+
+
+def design_tanh(q_in: int, in_max: float, target: float = 2.0 ** -20, max_seg: int = 128) -> TanhSpec:
+    s_sat = math.atanh(1.0 - target / 4)
+    for degree in range(2, 7):
+        for w in range(0, 7):
+            if w > q_in:
+                break
+            h = 2.0 ** -w
+            nseg = int(math.ceil(s_sat / h))
+            if nseg > max_seg:
+                break
+            ok = True
+            for i in range(nseg):
+                cs = cheb_poly(lambda z, a=i * h: np.tanh(a + z), 0.0, h, degree)
+                zs = np.linspace(0, h, 401)
+                if np.max(np.abs(poly_eval(cs, zs) - np.tanh(i * h + zs))) > target / 4:
+                    ok = False
+                    break
+            if ok:
+                fl = [cheb_poly(lambda z, a=i * h: np.tanh(a + z), 0.0, h, degree) for i in range(nseg)]
+                mags = [sum(abs(c) * h ** k for k, c in enumerate(cs)) for cs in fl]
+                q_c = min(30, fit_q(max(mags + [float(np.max(np.abs(np.array(fl))))]) * 1.01, cap=30))
+                coef = [[int(round(c * 2.0 ** q_c)) for c in cs] for cs in fl]
+                sat_raw = nseg << (q_in - w)
+                q_out = q_c          # the output shares the coefficients' format (|tanh| <= 1 fits)
+                spec = TanhSpec("tanh", q_in, q_out, w, degree, nseg, q_c, coef, sat_raw)
+                top = min(int(in_max * 2 ** q_in), sat_raw + (1 << q_in))
+                s = np.unique(np.concatenate([np.linspace(0, top, 400001).astype(np.int64),
+                                              np.arange(nseg + 1) << (q_in - w)]))
+                got = spec.eval(s) / 2.0 ** q_out
+                spec.approx_err = float(np.max(np.abs(got - np.tanh(s / 2.0 ** q_in)))) + 2.0 ** -q_out
+                return spec
+    raise ValueError("tanh: no segmented polynomial reaches the target")
+
+
+# ----------------------------------------------------------------------------------------
+# 1/D for D in a proven positive range: 32-bit unsigned division of a 16-bit-ish divisor for
+# the first estimate, one Newton-Raphson step y (2 - D y) in 64-bit products.
+
+@dataclass
+class RecipSpec:
+    name: str
+    q_in: int
+    q_out: int
+    raw_min: int
+    raw_max: int
+    t: int                # divisor shift: d16 = D >> t
+    num_shift: int        # y0 = (2^31 / d16) << num_shift  (or >> -num_shift)
+    q_two: int            # format of the product D*y (2 is 2 << q_two)
+    approx_err: float = 0.0   # relative
+
+    def eval(self, d: np.ndarray) -> np.ndarray:
+        d = np.asarray(d, dtype=np.int64)
+        d16 = d >> self.t
+        y0 = (np.int64(1) << 31) // d16
+        y0 = y0 << self.num_shift if self.num_shift >= 0 else y0 >> -self.num_shift
+        # e = D*y0 in Q q_two
+        sh = self.q_in + self.q_out - self.q_two
+        e = _rshift_round_pos(d * y0, sh)
+        two = np.int64(2) << self.q_two
+        y1 = _rshift_round(y0 * (two - e), self.q_two)
+        return y1
+
+
+def design_recip(q_in: int, raw_min: int, raw_max: int) -> RecipSpec:
+    vmax = 2.0 ** q_in / raw_min
+    q_out = fit_q(vmax * 1.001, cap=60)
+    t = max(0, raw_max.bit_length() - 16)
+    # y0 = 2^(q_out + q_in - t) / d16 ; we compute 2^31 / d16 then shift by (q_out + q_in - t - 31)
+    num_shift = q_out + q_in - t - 31
+    q_two = 29            # D*y ~ 1, 2 - D*y in [~0.9, ~1.1]: Q29 has room
+    spec = RecipSpec("recip", q_in, q_out, raw_min, raw_max, t, num_shift, q_two)
+    d = np.unique(np.concatenate([np.linspace(raw_min, raw_max, 200001).astype(np.int64),
+                                  np.array([raw_min, raw_max], dtype=np.int64)]))
+    got = spec.eval(d) / 2.0 ** q_out
+    want = 2.0 ** q_in / d
+    spec.approx_err = float(np.max(np.abs(got - want) / want)) + 2.0 ** -q_out / float(want.min())
+    if spec.approx_err > 2.0 ** -24:
+        raise ValueError(f"recip: relative error {spec.approx_err:g} too large")
+    return spec

@@ -1,0 +1,206 @@
+"""Render the law (uprise_law.h/.c, uprise_fix.h), manifest.json and the message files.
+
+``generate(cfg, out_dir, arith)`` is deterministic: the same configuration and code give
+byte-identical files (no time stamps, sorted JSON, fixed number formatting).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import jinja2
+
+from codegen import numeric
+from codegen.numeric import Design, c_float, c_int
+from host.errors import UserError
+
+TEMPLATE_DIR = Path(__file__).with_name("templates")
+LAW_FILES = ("uprise_law.h", "uprise_law.c", "uprise_fix.h")
+UNITS = {"x": "m", "x_d": "m", "xdot": "m/s", "xdot_d": "m/s", "xddot_d": "m/s^2", "theta": "rad",
+         "thetadot": "rad/s", "phi": "rad"}
+ENV_FIELD = {"x": "x", "x_d": "x", "xdot": "xdot", "xdot_d": "xdot", "xddot_d": "xddot_d", "theta": "theta",
+             "thetadot": "thetadot", "phi": "phi"}
+ARITHS = ("fixed", "float32")
+
+
+def _env() -> jinja2.Environment:
+    return jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATE_DIR)), undefined=jinja2.StrictUndefined,
+                              keep_trailing_newline=True, trim_blocks=True, lstrip_blocks=True)
+
+
+def _g(v: float) -> str:
+    return f"{v:.6g}"
+
+
+def design(cfg, arith: str = "fixed") -> Design:
+    if arith not in ARITHS:
+        raise UserError(f"--arith: must be one of {', '.join(ARITHS)}, got {arith!r}")
+    try:
+        return numeric.build_law(cfg, arith)
+    except ValueError as exc:
+        raise UserError(f"numeric design failed for {cfg.source}: {exc}") from None
+
+
+def _context(cfg, d: Design) -> dict:
+    fixed = d.arith == "fixed"
+    e = cfg.envelope
+    wire_rows = [{"name": n, "q": d.qin[n], "unit": UNITS[n], "env": _g(getattr(e, ENV_FIELD[n])),
+                  "raw": str(d.env_raw[n]), "lsb": f"{2.0 ** -d.qin[n]:.3g}"} for n in numeric.WIRE]
+    ctype = "int32_t" if fixed else "float"
+    pows = []
+    for p in d.pows:
+        tname = p.name.upper()
+        if fixed:
+            pows.append({"name": p.name, "tname": tname, "gamma_text": p.gamma_text, "q_in": p.q_in,
+                         "q_out": p.q_out, "nseg": 1 << p.seg_bits, "degree": p.degree, "q_c": p.q_c,
+                         "seg_bits": p.seg_bits, "coef": [[c_int(v) for v in row] for row in p.coef],
+                         "ntab": len(p.tmant), "tab": [c_int(v) for v in p.tmant],
+                         "shifts": [f"{v}u" for v in p.tshift], "p_min": p.p_min, "p_max": p.p_max,
+                         "raw_min": p.raw_min, "zero_is_zero": p.zero_is_zero,
+                         "horner": list(range(p.degree - 1, -1, -1))})
+        else:
+            pows.append({"name": p.name, "tname": tname, "gamma_text": p.gamma_text, "q_in": "float",
+                         "nseg": 1 << p.seg_bits, "degree": p.degree, "seg_bits": p.seg_bits,
+                         "coef": [[c_float(v) for v in row] for row in p.coef], "ntab": len(p.texp),
+                         "tab": [c_float(v) for v in p.texp], "e_min": p.e_min, "e_max": p.e_max,
+                         "zero_is_zero": p.zero_is_zero, "inv_n": c_float(1.0 / (1 << p.seg_bits)),
+                         "horner": list(range(p.degree - 1, -1, -1))})
+    tanh = None
+    if d.tanh is not None:
+        t = d.tanh
+        if fixed:
+            tanh = {"nseg": t.nseg, "w": t.w, "degree": t.degree, "coef": [[c_int(v) for v in r] for r in t.coef],
+                    "sat_raw": c_int(t.sat_raw), "sat_text": _g(t.sat_raw / 2.0 ** t.q_in), "one": c_int(1 << t.q_out),
+                    "shift": t.seg_shift, "q_in": t.q_in, "horner": list(range(t.degree - 1, -1, -1))}
+        else:
+            tanh = {"nseg": t.nseg, "w": t.w, "degree": t.degree, "coef": [[c_float(v) for v in r] for r in t.coef],
+                    "sat": c_float(t.sat), "sat_text": _g(t.sat), "inv_h": c_float(2.0 ** t.w),
+                    "h": c_float(2.0 ** -t.w), "horner": list(range(t.degree - 1, -1, -1))}
+    recip = None
+    if d.recip is not None:
+        r = d.recip
+        recip = {"q_in": r.q_in, "q_out": r.q_out, "raw_min": r.raw_min, "raw_max": r.raw_max, "t": r.t,
+                 "num_shift": r.num_shift, "q_two": r.q_two, "e_shift": r.q_in + r.q_out - r.q_two}
+    approx_rows = []
+    for p in d.polys:
+        approx_rows.append(f"{p.what}: odd/even polynomial degree {p.degree} on [{_g(p.lo)}, {_g(p.hi)}], "
+                           f"max error {p.approx_err:.2e}")
+    for p in d.pows:
+        if fixed:
+            approx_rows.append(f"|u|^({p.gamma_text}) ({p.name}): {1 << p.seg_bits} segments, degree {p.degree}, "
+                               f"u in [{_g(p.raw_min / 2.0 ** p.q_in)}, {_g(p.raw_max / 2.0 ** p.q_in)}], "
+                               f"max abs error {p.approx_err:.2e} (relative {p.rel_err:.1e})")
+        else:
+            approx_rows.append(f"|u|^({p.gamma_text}) ({p.name}): {1 << p.seg_bits} segments, degree {p.degree}")
+    if d.tanh is not None and fixed:
+        approx_rows.append(f"tanh: {d.tanh.nseg} segments of 2^-{d.tanh.w}, degree {d.tanh.degree}, "
+                           f"max error {d.tanh.approx_err:.2e}")
+    if d.recip is not None:
+        approx_rows.append(f"1/|D|: 32-bit udiv + one Newton step, relative error {d.recip.approx_err:.2e}")
+    if fixed:
+        signal_rows = [f"{n.name:<8} Q{n.q:<3} [{n.lo:+.6g}, {n.hi:+.6g}]  +-{n.err:.2g}" for n in d.nodes]
+        probes = [{"name": name, "doc": f"{kind}, Q{qi} -> Q{qo}", "call": f"{fn}(x)"}
+                  for name, fn, kind, qi, qo in d.probes]
+    else:
+        signal_rows = [f"{n.name:<8} [{n.lo:+.6g}, {n.hi:+.6g}]" for n in d.nodes]
+        probes = []
+    sat_list = ", ".join(d.saturating)
+    return dict(
+        arith=d.arith, fixed=fixed, source=Path(cfg.source).name if cfg.source else "<built-in>",
+        digest=cfg.digest(), wire_rows=wire_rows, x_err=_g(e.x_err), x_err_raw=d.x_err_raw, q_tau=d.q_tau,
+        limit=_g(cfg.limits.torque), limit_raw=d.tau_limit_raw, n_sat=len(d.saturating), sat_list=sat_list,
+        err_bound=(f"{d.err_bound:.2e}" if fixed else "(float32: measured, see manifest.json)"),
+        control_hz=int(round(cfg.rate.control_hz)),
+        timeout_ticks=int(math.ceil(cfg.limits.timeout_ms * 1e-3 * cfg.rate.control_hz - 1e-9)),
+        timeout_ms=_g(cfg.limits.timeout_ms), theta_fall_raw=d.theta_fall_raw, theta_fall=_g(e.theta),
+        q_theta=d.qin["theta"], probes=probes, ctype=ctype, pows=pows, tanh=tanh, recip=recip,
+        approx_rows=approx_rows, signal_rows=signal_rows,
+        env_checks=[{"name": n, "raw": d.env_raw[n]} for n in numeric.WIRE],
+        stmts=d.stmts, n_name=d.n_name, r_name=d.r_name, q_n=d.q_n, q_r=d.q_r, tau_shift=d.tau_shift,
+        tau_negate=d.tau_negate, d_name=d.float_d, tau_scale=c_float(2.0 ** d.q_tau),
+    )
+
+
+def render(cfg, arith: str = "fixed") -> tuple[Design, dict[str, str]]:
+    """The design and the law's file texts (name -> text), without writing anything."""
+    d = design(cfg, arith)
+    ctx = _context(cfg, d)
+    env = _env()
+    files = {"uprise_law.h": env.get_template("uprise_law.h.j2").render(**ctx),
+             "uprise_law.c": env.get_template("uprise_law.c.j2").render(**ctx)}
+    if arith == "fixed":
+        files["uprise_fix.h"] = env.get_template("uprise_fix.h.j2").render(**ctx)
+    return d, files
+
+
+def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> dict:
+    e = {
+        "generator": "uprise codegen",
+        "arith": d.arith,
+        "config_sha256": cfg.digest(),
+        "config_source": Path(cfg.source).name if cfg.source else "<built-in>",
+        "qformats": d.qformats,
+        "envelope_raw": dict(d.env_raw, x_err=d.x_err_raw),
+        "tau_limit_raw": d.tau_limit_raw,
+        "theta_fall_raw": d.theta_fall_raw,
+        "rounding": "inputs: round half away from zero (host.claw.quantize); internal: round half away from zero",
+        "error_bound_tau": (d.err_bound if d.arith == "fixed" else None),
+        "saturating_ops": list(d.saturating),
+        "approximations": {
+            **{p.name: {"degree": p.degree, "domain": [p.lo, p.hi], "max_error": p.approx_err} for p in d.polys},
+            **({p.name: {"gamma": p.gamma_text, "segments": 1 << p.seg_bits, "degree": p.degree,
+                         "max_abs_error": p.approx_err, "q_in": p.q_in, "q_out": p.q_out}
+                for p in d.pows} if d.arith == "fixed" else {}),
+            **({"tanh": {"segments": d.tanh.nseg, "degree": d.tanh.degree, "max_error": d.tanh.approx_err}}
+               if d.tanh is not None and d.arith == "fixed" else {}),
+            **({"recip": {"relative_error": d.recip.approx_err}} if d.recip is not None else {}),
+        },
+        "signals": ({n.name: {"q": n.q, "range": [n.lo, n.hi], "err": n.err} for n in d.nodes}
+                    if d.arith == "fixed" else {}),
+        "files": {name: hashlib.sha256(text.encode()).hexdigest() for name, text in sorted({**files, **extra}.items())},
+    }
+    return e
+
+
+def _write(path: Path, text: str) -> None:
+    path.write_text(text, encoding="utf-8", newline="\n")
+
+
+def generate(cfg, out_dir: str | Path, arith: str = "fixed", proto: bool = True) -> Path:
+    """Write the law, manifest.json and (if codegen.proto is importable) uprise_proto.h / uprise.dbc."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    d, files = render(cfg, arith)
+    for stale in LAW_FILES:
+        if stale not in files and (out / stale).exists():
+            (out / stale).unlink()
+    for name, text in files.items():
+        _write(out / name, text)
+    extra: dict[str, str] = {}
+    if proto:
+        try:
+            from codegen import proto as proto_mod
+        except ImportError:          # the message-schema renderer is another engineer's part
+            proto_mod = None
+        if proto_mod is not None:
+            schema = proto_mod.load_schema()
+            q = d.qformats
+            h = proto_mod.render_c_header(schema, q, out)
+            db = proto_mod.render_dbc(schema, q, out / "uprise.dbc")
+            extra = {h.name: h.read_text(encoding="utf-8"), db.name: db.read_text(encoding="utf-8")}
+    m = manifest(cfg, d, files, extra)
+    _write(out / "manifest.json", json.dumps(m, indent=2, sort_keys=True) + "\n")
+    return out
+
+
+def law_hash(law_dir: str | Path) -> str:
+    """Hash of the generated C files of a law folder (the cffi cache key)."""
+    h = hashlib.sha256()
+    law_dir = Path(law_dir)
+    for name in LAW_FILES:
+        p = law_dir / name
+        if p.exists():
+            h.update(name.encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()

@@ -1,0 +1,546 @@
+"""Numeric design of the generated law: Q formats, interval/error pass, statement list.
+
+The law is written once (``build_law``) against a tiny expression builder. In fixed mode
+every node carries
+
+* ``lo, hi``: an interval containing the exact real value of the node for every input in the
+  declared envelope (interval arithmetic),
+* ``err``: a bound on |computed - exact| (rounding, approximation, propagated input error),
+* ``q``: the fraction bits of its int32 container, the largest with
+  ``max(|lo|, |hi|) + err`` fitting (with a few LSBs of margin): that *is* the proof that
+  the container cannot overflow. Additions align operands by shifts; products are int64
+  (32x32->64, one ``smull`` on Cortex-M3) rounded back to int32.
+
+If an operation could not be proven (its format would have fewer fraction bits than the
+node's ``min_q``), it is emitted as a saturating operation that sets UPRISE_FLAG_OVERFLOW;
+``Design.saturating`` lists them (empty for the shipped configuration).
+
+In float32 mode the same calls emit float expressions (same polynomials and tables, no
+libm) and the interval pass is only used to choose the polynomial domains.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from codegen import approx
+from codegen.approx import INT32_MAX, fit_q
+
+WIRE = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
+
+
+def c_int(v: int) -> str:
+    if v == -(1 << 31):
+        return "INT32_MIN"
+    return f"INT32_C({v})"
+
+
+def c_float(v: float) -> str:
+    s = f"{float(v):.9e}"
+    return f"{s}f"
+
+
+@dataclass
+class Node:
+    name: str
+    lo: float
+    hi: float
+    err: float
+    q: int
+    doc: str = ""
+    const: float | None = None     # constants are folded into products/additions
+
+    @property
+    def mag(self) -> float:
+        return max(abs(self.lo), abs(self.hi)) + self.err
+
+
+@dataclass
+class Stmt:
+    ctype: str
+    name: str
+    expr: str
+    comment: str
+
+
+@dataclass
+class Func:
+    """A generated static helper: its statements and signature."""
+
+    name: str
+    ret: str
+    params: str
+    body: list[Stmt]
+    result: str
+    doc: str
+
+
+def _imul(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, float]:
+    ps = [a[0] * b[0], a[0] * b[1], a[1] * b[0], a[1] * b[1]]
+    return min(ps), max(ps)
+
+
+class Builder:
+    def __init__(self, arith: str, prefix: str = "") -> None:
+        assert arith in ("fixed", "float32")
+        self.arith = arith
+        self.fixed = arith == "fixed"
+        self.stmts: list[Stmt] = []
+        self.nodes: list[Node] = []
+        self.saturating: list[str] = []
+        self.prefix = prefix
+        self._n = 0
+
+    # -- plumbing --------------------------------------------------------------------
+    def _emit(self, node: Node, expr: str, comment: str = "") -> Node:
+        if self.fixed:
+            rng = f"[{node.lo:.6g}, {node.hi:.6g}] +-{node.err:.2g} Q{node.q}"
+            self.stmts.append(Stmt("int32_t", node.name, expr, f"{comment}  {rng}".strip()))
+        else:
+            self.stmts.append(Stmt("float", node.name, expr, comment))
+        self.nodes.append(node)
+        return node
+
+    def _node(self, name: str, lo: float, hi: float, err: float, min_q: int | None = None) -> tuple[Node, bool]:
+        q = fit_q(max(abs(lo), abs(hi)) + err)
+        sat = False
+        if min_q is not None and q < min_q:
+            q, sat = min_q, True
+        return Node(self.prefix + name, lo, hi, err, q), sat
+
+    def param(self, name: str, lo: float, hi: float, q: int, err: float = 0.0, c_name: str | None = None) -> Node:
+        n = Node(c_name or name, lo, hi, err, q)
+        self.nodes.append(n)
+        return n
+
+    def const(self, v: float) -> Node:
+        return Node(repr(v), v, v, 0.0, fit_q(abs(v)), const=float(v))
+
+    def _align(self, a: Node, q: int) -> tuple[str, float]:
+        """Expression of a in Q q and the rounding error added."""
+        if a.const is not None:
+            raw = int(round(a.const * 2.0 ** q))
+            return c_int(raw), abs(raw / 2.0 ** q - a.const)
+        if a.q == q:
+            return a.name, 0.0
+        if a.q > q:
+            return f"uq_shr({a.name}, {a.q - q}u)", 0.5 * 2.0 ** -q
+        k = q - a.q
+        return (f"uq_shl({a.name}, {k}u)" if k <= 30 else f"uq_shl64({a.name}, {k}u)"), 0.0
+
+    def _fl(self, a: Node) -> str:
+        return c_float(a.const) if a.const is not None else a.name
+
+    # -- arithmetic ------------------------------------------------------------------
+    def add(self, a: Node, b: Node, name: str, sub: bool = False, doc: str = "", min_q: int | None = None) -> Node:
+        blo, bhi = (-b.hi, -b.lo) if sub else (b.lo, b.hi)
+        lo, hi = a.lo + blo, a.hi + bhi
+        n, sat = self._node(name, lo, hi, a.err + b.err, min_q)
+        op = "-" if sub else "+"
+        if not self.fixed:
+            return self._emit(n, f"{self._fl(a)} {op} {self._fl(b)}", doc)
+        q = n.q
+        if not sat:
+            for o in (a, b):
+                if o.const is None:
+                    q = min(q, fit_q(o.mag))
+            n.q = q
+        ea, ra = self._align(a, q)
+        eb, rb = self._align(b, q)
+        n.err += ra + rb
+        if sat:
+            self.saturating.append(n.name)
+            fn = "uq_sub_sat" if sub else "uq_add_sat"
+            return self._emit(n, f"{fn}({ea}, {eb}, &ovf)", doc + " (saturating: not proven)")
+        return self._emit(n, f"{ea} {op} {eb}", doc)
+
+    def sub(self, a: Node, b: Node, name: str, doc: str = "", min_q: int | None = None) -> Node:
+        return self.add(a, b, name, sub=True, doc=doc, min_q=min_q)
+
+    def mul(self, a: Node, b: Node, name: str, doc: str = "", min_q: int | None = None) -> Node:
+        if a.const is not None and b.const is None:
+            a, b = b, a
+        lo, hi = _imul((a.lo, a.hi), (b.lo, b.hi))
+        ma, mb = max(abs(a.lo), abs(a.hi)), max(abs(b.lo), abs(b.hi))
+        if b.const is not None:
+            # Quantise the constant at its best format; its quantisation error counts.
+            qb = fit_q(abs(b.const))
+            braw = int(round(b.const * 2.0 ** qb))
+            eb = abs(braw / 2.0 ** qb - b.const)
+            err = ma * eb + mb * a.err + a.err * eb
+            n, sat = self._node(name, lo, hi, err, min_q)
+            if not self.fixed:
+                return self._emit(n, f"{a.name} * {c_float(b.const)}", doc)
+            bexpr, bq = c_int(braw), qb
+        else:
+            err = ma * b.err + mb * a.err + a.err * b.err
+            n, sat = self._node(name, lo, hi, err, min_q)
+            if not self.fixed:
+                return self._emit(n, f"{a.name} * {b.name}", doc)
+            bexpr, bq = b.name, b.q
+        s = a.q + bq - n.q
+        if s > 62:
+            raise ValueError(f"{name}: product shift {s} out of range")
+        if s >= 1:
+            n.err += 0.5 * 2.0 ** -n.q
+        if sat:
+            self.saturating.append(n.name)
+            return self._emit(n, f"uq_mul_sat({a.name}, {bexpr}, {s}, &ovf)", doc + " (saturating: not proven)")
+        if s >= 1:
+            return self._emit(n, f"uq_mul({a.name}, {bexpr}, {s}u)", doc)
+        return self._emit(n, f"uq_mul_shl({a.name}, {bexpr}, {-s}u)", doc)
+
+    def requant(self, a: Node, name: str, doc: str = "") -> Node:
+        """a in the best format for its range (an exact left shift, or a rounding right shift)."""
+        n = Node(self.prefix + name, a.lo, a.hi, a.err, fit_q(a.mag))
+        if not self.fixed:
+            return self._emit(n, a.name, doc)
+        expr, r = self._align(a, n.q)
+        n.err += r
+        return self._emit(n, expr, doc)
+
+    def neg(self, a: Node, name: str, doc: str = "") -> Node:
+        n = Node(self.prefix + name, -a.hi, -a.lo, a.err, a.q)
+        return self._emit(n, f"-{a.name}", doc)
+
+    def abs(self, a: Node, name: str, doc: str = "") -> Node:
+        lo = 0.0 if a.lo <= 0 <= a.hi else min(abs(a.lo), abs(a.hi))
+        n = Node(self.prefix + name, lo, max(abs(a.lo), abs(a.hi)), a.err, a.q)
+        if not self.fixed:
+            return self._emit(n, f"({a.name} < 0.0f ? -{a.name} : {a.name})", doc)
+        return self._emit(n, f"({a.name} < 0 ? -{a.name} : {a.name})", doc)
+
+    def maxc(self, a: Node, v: float, name: str, doc: str = "") -> Node:
+        n = Node(self.prefix + name, max(a.lo, v), max(a.hi, v), a.err, a.q)
+        if not self.fixed:
+            return self._emit(n, f"({a.name} < {c_float(v)} ? {c_float(v)} : {a.name})", doc)
+        raw = int(round(v * 2.0 ** a.q))
+        n.err += abs(raw / 2.0 ** a.q - v)
+        return self._emit(n, f"({a.name} < {c_int(raw)} ? {c_int(raw)} : {a.name})", doc)
+
+    def copysign(self, mag: Node, sgn: Node, name: str, doc: str = "") -> Node:
+        m = max(abs(mag.lo), abs(mag.hi))
+        n = Node(self.prefix + name, -m, m, mag.err, mag.q)
+        zero = "0.0f" if not self.fixed else "0"
+        return self._emit(n, f"({sgn.name} < {zero} ? -{mag.name} : {mag.name})", doc)
+
+    def call(self, fn: str, arg: Node, name: str, lo: float, hi: float, err: float, q: int, doc: str = "") -> Node:
+        n = Node(self.prefix + name, lo, hi, err, q)
+        return self._emit(n, f"{fn}({arg.name})", doc)
+
+    def poly(self, spec: approx.PolySpec, x: Node, name: str, doc: str = "") -> Node:
+        """Horner in x^2 (odd: times x); the approximation error is added at the end."""
+        x2 = self.mul(x, x, f"{name}_x2")
+        terms = spec.terms
+        y = self.const(terms[-1])
+        for k in range(len(terms) - 2, -1, -1):
+            t = self.mul(x2, y, f"{name}_h{k}") if y.const is None else self.mul(x2, y, f"{name}_h{k}")
+            y = self.add(self.const(terms[k]), t, f"{name}_p{k}")
+        if spec.parity == "odd":
+            y = self.mul(x, y, name, doc)
+        # the exact function's range and the approximation error
+        y.lo, y.hi = max(y.lo, spec.f_lo), min(y.hi, spec.f_hi)
+        y.err += spec.approx_err
+        y.doc = doc
+        return y
+
+
+# ------------------------------------------------------------------------------------------
+# The law
+
+@dataclass
+class Design:
+    cfg: object
+    arith: str
+    qin: dict[str, int]
+    q_tau: int
+    env_raw: dict[str, int]
+    x_err_raw: int
+    tau_limit_raw: int
+    theta_fall_raw: int
+    funcs: list[Func]
+    stmts: list[Stmt]
+    nodes: list[Node]
+    polys: list[approx.PolySpec]
+    pows: list[approx.PowSpec]
+    tanh: approx.TanhSpec | None
+    recip: approx.RecipSpec | None
+    n_name: str
+    r_name: str
+    q_n: int
+    q_r: int
+    tau_shift: int
+    saturating: list[str]
+    err_bound: float                # worst-case |tau_C - tau_exact| (N m), before the clip
+    notes: list[str] = field(default_factory=list)
+    float_n: str = ""
+    float_d: str = ""
+    tau_negate: bool = True         # fixed: tau = -N R (D > 0) or +N R (R = 1/|D|, D < 0)
+    probes: list[tuple[str, str, str, int, int]] = field(default_factory=list)  # (name, fn, kind, q_in, q_out)
+
+    @property
+    def qformats(self) -> dict[str, int]:
+        d = dict(self.qin)
+        d["tau"] = self.q_tau
+        return d
+
+
+def wire_formats(cfg) -> dict[str, int]:
+    """Q formats of the wire signals: every value up to twice its envelope bound fits, so
+    that a difference of two in-envelope values (xdot - xdot_d) needs no shift."""
+    e = cfg.envelope
+    bounds = {"x": e.x, "x_d": e.x, "xdot": e.xdot, "xdot_d": e.xdot, "xddot_d": e.xddot_d,
+              "theta": e.theta, "thetadot": e.thetadot, "phi": e.phi, "tau": cfg.limits.torque}
+    return {k: min(31, fit_q(2.0 * v)) for k, v in bounds.items()}
+
+
+def _pow_text(num: int, den: int) -> str:
+    g = math.gcd(num, den)
+    num, den = num // g, den // g
+    return f"{num}/{den}" if den != 1 else f"{num}"
+
+
+def build_law(cfg, arith: str = "fixed") -> Design:
+    from host.model import Coeffs, theta_s
+
+    g = cfg.controller
+    env = cfg.envelope
+    k = Coeffs.of(cfg.plant)
+    wq = wire_formats(cfg)
+    qin = {n: wq[n] for n in WIRE}
+    q_tau = wq["tau"]
+    env_bound = {"x": env.x, "x_d": env.x, "xdot": env.xdot, "xdot_d": env.xdot, "xddot_d": env.xddot_d,
+                 "theta": env.theta, "thetadot": env.thetadot, "phi": env.phi}
+    env_raw = {n: int(math.floor(env_bound[n] * 2.0 ** qin[n])) for n in WIRE}
+    x_err_raw = int(math.floor(env.x_err * 2.0 ** qin["x"]))
+    b = Builder(arith)
+    fx = b.fixed
+    polys: list[approx.PolySpec] = []
+    pows: list[approx.PowSpec] = []
+    funcs: list[Func] = []
+    probes: list[tuple[str, str, str, int, int]] = []
+
+    # ---- inputs (raw ints; the float variant converts them) -------------------------
+    def inp(name: str, lo: float, hi: float, q: int, raw_expr: str) -> Node:
+        if fx:
+            b.stmts.append(Stmt("int32_t", name, raw_expr, f"[{lo:.6g}, {hi:.6g}] Q{q} (exact)"))
+            return b.param(name, lo, hi, q)
+        b.stmts.append(Stmt("float", name, f"(float)({raw_expr}) * {c_float(2.0 ** -q)}", "converted input"))
+        return b.param(name, lo, hi, q)
+
+    # e1 = x - x_d: |e1| <= x_err is checked before (in int64), so the int32 difference is exact.
+    e1 = inp("e1", -env.x_err, env.x_err, qin["x"], "(int32_t)((int64_t)in->x - (int64_t)in->x_d)")
+    e2 = inp("e2", -2 * env.xdot, 2 * env.xdot, qin["xdot"], "in->xdot - in->xdot_d")
+    th = inp("th", -env.theta, env.theta, qin["theta"], "in->theta")
+    e4 = inp("e4", -env.thetadot, env.thetadot, qin["thetadot"], "in->thetadot")
+    ph = inp("ph", -env.phi, env.phi, qin["phi"], "in->phi")
+    xdd = inp("xdd", -env.xddot_d, env.xddot_d, qin["xddot_d"], "in->xddot_d")
+    # e1 in its own best format (exact left shift) for the fractional powers
+    if fx:
+        e1 = b.requant(e1, "e1n", doc="e1 in its best format")
+
+    # ---- trigonometry (polynomials; domains from the envelope) ----------------------
+    psi_max = env.theta + env.phi
+    psi = b.add(th, ph, "psi", doc="theta + phi")
+    tgt = 2.0 ** -27
+    sp = approx.design_poly("sin_psi", "sin(theta+phi)", np.sin, -psi_max, psi_max, "odd", tgt)
+    cp = approx.design_poly("cos_psi", "cos(theta+phi)", np.cos, -psi_max, psi_max, "even", tgt)
+    st = approx.design_poly("sin_th", "sin(theta)", np.sin, -env.theta, env.theta, "odd", tgt)
+    ratio = k.slope_ratio
+    tdp = approx.design_poly("theta_d", "theta_d = asin(r (m_p+m_w)/(m_p l) sin(phi))",
+                             lambda p: np.arcsin(ratio * np.sin(p)), -env.phi, env.phi, "odd", 2.0 ** -28)
+    sph = approx.design_poly("sin_ph", "sin(phi)", np.sin, -env.phi, env.phi, "odd", tgt)
+    polys += [sp, cp, st, tdp, sph]
+    sps = b.poly(sp, psi, "sps", "sin(psi)")
+    cps = b.poly(cp, psi, "cps", "cos(psi)")
+    sth = b.poly(st, th, "sth", "sin(theta)")
+    sphi = b.poly(sph, ph, "sphi", "sin(phi)")
+    thd = b.poly(tdp, ph, "thd", "theta_d(phi)")
+    e3 = b.sub(th, thd, "e3", doc="theta - theta_d")
+
+    # ---- the two sliding surfaces -----------------------------------------------------
+    tanh_spec = None
+
+    def channel(i: int, e: Node, edot: Node, alpha: float, beta: float, p: int, q: int):
+        """(s_i, A_i without the reference acceleration): s = edot + alpha e + beta sig(e)^rho,
+        A = edot (alpha + rho beta |e|^(rho-1))."""
+        rho = q / p
+        ae = b.mul(e, b.const(alpha), f"ae{i}", f"alpha{i} e")
+        s = b.add(edot, ae, f"sl{i}")
+        if beta == 0.0 or q == p:
+            if beta != 0.0:          # rho = 1: sig(e)^1 = e, |e|^0 = 1
+                s = b.add(s, b.mul(e, b.const(beta), f"be{i}"), f"s{i}")
+                gain = b.const(alpha + beta)
+            else:
+                gain = b.const(alpha)
+            A = b.mul(edot, gain, f"A{i}", f"(alpha{i} + rho beta |e|^(rho-1)) edot")
+            return s, A
+        m = b.abs(e, f"m{i}", f"|e{i}|")
+        if rho > 1:
+            gam = rho - 1.0
+            dom_lo = 0.0
+            u_in = m
+        else:
+            gam = rho - 1.0
+            dom_lo = g.e_floor
+            u_in = b.maxc(m, g.e_floor, f"mf{i}", f"max(|e{i}|, e_floor)")
+        u = pow_node(i, f"u{i}", u_in, gam, _pow_text(q - p, p), dom_lo)
+        if rho > 1:
+            sig = b.mul(e, u, f"sig{i}", f"sig(e{i})^rho{i} = e |e|^(rho-1)")
+        else:
+            pm = pow_node(i, f"pw{i}", m, rho, _pow_text(q, p), 0.0, suffix="r")
+            sig = b.copysign(pm, e, f"sig{i}", f"sig(e{i})^rho{i}")
+        s = b.add(s, b.mul(sig, b.const(beta), f"bs{i}"), f"s{i}", doc=f"s{i}")
+        gain = b.add(b.const(alpha), b.mul(u, b.const(rho * beta), f"rbu{i}"), f"gn{i}")
+        A = b.mul(edot, gain, f"A{i}", f"(alpha{i} + rho beta |e|^(rho-1)) edot")
+        return s, A
+
+    def pow_node(i: int, name: str, u: Node, gam: float, text: str, dom_lo: float, suffix: str = "d") -> Node:
+        fn = f"uprise_pow{i}{suffix}"
+        hi = u.hi + u.err
+        lo_eff = max(dom_lo, 0.0)
+        if fx:
+            raw_max = int(math.ceil(hi * 2.0 ** u.q))
+            raw_min = max(1, int(math.floor(lo_eff * 2.0 ** u.q))) if dom_lo > 0 else 1
+            spec = approx.design_pow(fn, gam, text, u.q, raw_min, raw_max)
+            pows.append(spec)
+            vmax = max((raw_min / 2.0 ** u.q) ** gam, (raw_max / 2.0 ** u.q) ** gam)
+            vmin = 0.0 if gam > 0 else min((raw_min / 2.0 ** u.q) ** gam, (raw_max / 2.0 ** u.q) ** gam)
+            # propagated input error: Hoelder (0<gam<1), Lipschitz otherwise
+            if u.err == 0:
+                perr = 0.0
+            elif 0 < gam < 1:
+                perr = u.err ** gam
+            elif gam >= 1:
+                perr = gam * hi ** (gam - 1) * u.err
+            else:
+                perr = abs(gam) * lo_eff ** (gam - 1) * u.err
+            probes.append((fn, fn, "pow", u.q, spec.q_out))
+            return b.call(fn, u, name, vmin, vmax, spec.approx_err + perr, spec.q_out, f"|.|^({text})")
+        pows.append(_float_pow_spec(fn, gam, text, lo_eff, hi))
+        vmax = max(lo_eff ** gam if lo_eff > 0 else 0.0, hi ** gam)
+        return b.call(fn, u, name, 0.0, vmax, 0.0, 0, f"|.|^({text})")
+
+    s1, A1 = channel(1, e1, e2, g.alpha1, g.beta1, g.p1, g.q1)
+    A1 = b.sub(A1, xdd, "A1x", doc="A1 - xddot_d")
+    s2, A2 = channel(2, e3, e4, g.alpha2, g.beta2, g.p2, g.q2)
+    S = b.add(b.mul(s1, b.const(g.k1), "k1s1"), b.mul(s2, b.const(g.k2), "k2s2"), "S", doc="S = k1 s1 + k2 s2")
+    if g.switching == "tanh":
+        if fx:
+            tanh_spec = approx.design_tanh(S.q, S.mag)
+            th_s = b.call("uprise_tanh", S, "tS", -1.0, 1.0, tanh_spec.approx_err + S.err, tanh_spec.q_out, "tanh(S)")
+            probes.append(("uprise_tanh", "uprise_tanh", "tanh", S.q, tanh_spec.q_out))
+        else:
+            tanh_spec = _float_tanh_spec(S.mag)
+            th_s = b.call("uprise_tanh", S, "tS", -1.0, 1.0, 0.0, 0, "tanh(S)")
+    else:
+        # sign(S): exact, as the reference's np.sign (0 at 0)
+        n = Node("tS", -1.0, 1.0, 0.0, 30)
+        if fx:
+            th_s = b._emit(n, "(S > 0 ? INT32_C(1073741824) : (S < 0 ? -INT32_C(1073741824) : 0))", "sign(S)")
+        else:
+            th_s = b._emit(n, "(S > 0.0f ? 1.0f : (S < 0.0f ? -1.0f : 0.0f))", "sign(S)")
+    W = b.add(b.mul(th_s, b.const(g.eta), "etaT"), b.mul(S, b.const(g.epsilon), "epsS"), "W",
+              doc="eta tanh(S) + eps S")
+
+    # ---- model terms, every 1/det cancelled -------------------------------------------
+    th2 = b.mul(e4, e4, "td2", "thetadot^2")
+    r1a = b.mul(b.mul(sps, th2, "spt"), b.const(k.mpl), "r1a")
+    R1 = b.sub(r1a, b.mul(sphi, b.const(k.mg), "r1b"), "R1", doc="m_p l sin(psi) thd^2 - g (m_p+m_w) sin(phi)")
+    R2 = b.mul(sth, b.const(k.mplg), "R2", "m_p g l sin(theta)")
+    bb = b.mul(cps, b.const(k.mpl), "b", "b = m_p l cos(psi)")
+    K1 = b.sub(b.const(g.k1 * k.c), b.mul(bb, b.const(g.k2), "k2b"), "K1", doc="k1 c - k2 b")
+    K2 = b.sub(b.const(g.k2 * k.a), b.mul(bb, b.const(g.k1), "k1b"), "K2", doc="k2 a - k1 b")
+    det = b.sub(b.const(k.a * k.c), b.mul(bb, bb, "b2"), "det", doc="det = a c - b^2")
+    # the true range of b^2 is within [mpl^2 cos^2(psi_max), mpl^2]: tighten det
+    det.lo = max(det.lo, k.a * k.c - k.mpl ** 2)
+    kA = b.add(b.add(b.mul(A1, b.const(g.k1), "k1A1"), b.mul(A2, b.const(g.k2), "k2A2"), "kA"), W, "kAW",
+               doc="k1 A1 + k2 A2 + W")
+    N = b.add(b.add(b.mul(R1, K1, "R1K1"), b.mul(R2, K2, "R2K2"), "F"), b.mul(det, kA, "dkA"), "N",
+              doc="N = k1 F1 + k2 F2 + det (k1 A1 + k2 A2 + W);  tau = -N / D")
+    dc = g.k1 * k.c / k.r - g.k2 * k.a
+    dk = k.mpl * (g.k1 - g.k2 / k.r)
+    D = b.add(b.const(dc), b.mul(cps, b.const(dk), "dkc"), "D", doc="D = k1 G1 + k2 G2 = det (k1 g1 + k2 g2)")
+    # exact range of D over the envelope (cos psi in [cos psi_max, 1]) intersected
+    dex = sorted([dc + dk * math.cos(psi_max), dc + dk])
+    D.lo, D.hi = max(D.lo, dex[0]), min(D.hi, dex[1])
+    if D.lo - D.err <= 0 <= D.hi + D.err:
+        raise ValueError("D = k1 G1 + k2 G2 is not proven away from zero over the envelope")
+    negD = D.hi < 0
+    recip_spec = None
+    notes: list[str] = []
+    limit = cfg.limits.torque
+    tau_limit_raw = int(math.floor(limit * 2.0 ** q_tau))
+    if fx:
+        Dm = b.neg(D, "Dm", "|D|") if negD else D
+        raw_min = int(math.floor((Dm.lo - Dm.err) * 2.0 ** Dm.q))
+        raw_max = int(math.ceil((Dm.hi + Dm.err) * 2.0 ** Dm.q))
+        recip_spec = approx.design_recip(Dm.q, raw_min, raw_max)
+        R = b.call("uprise_recip", Dm, "R", 1 / Dm.hi, 1 / Dm.lo,
+                   recip_spec.approx_err / Dm.lo + Dm.err / (Dm.lo - Dm.err) ** 2, recip_spec.q_out,
+                   "1/|D| (Newton-Raphson)")
+        probes.append(("uprise_recip", "uprise_recip", "recip", Dm.q, recip_spec.q_out))
+        tau_shift = N.q + R.q - q_tau
+        nmax = max(abs(N.lo), abs(N.hi))
+        err_bound = nmax * R.err + R.hi * N.err + N.err * R.err + 0.5 * 2.0 ** -q_tau
+        n_name, r_name, q_n, q_r = N.name, R.name, N.q, R.q
+    else:
+        tau_shift, err_bound = 0, float("nan")
+        n_name, r_name, q_n, q_r = N.name, D.name, 0, 0
+    return Design(cfg=cfg, arith=arith, qin=qin, q_tau=q_tau, env_raw=env_raw, x_err_raw=x_err_raw,
+                  tau_limit_raw=tau_limit_raw,
+                  theta_fall_raw=int(math.floor(env.theta * 2.0 ** qin["theta"])),
+                  funcs=funcs, stmts=b.stmts, nodes=b.nodes, polys=polys, pows=pows, tanh=tanh_spec,
+                  recip=recip_spec, n_name=n_name, r_name=r_name, q_n=q_n, q_r=q_r, tau_shift=tau_shift,
+                  saturating=b.saturating, err_bound=err_bound, notes=notes, probes=probes,
+                  float_n=N.name, float_d=D.name, tau_negate=not negD)
+
+
+# ---- float32 variants of the table helpers (same segmentation, float tables) -----------
+
+@dataclass
+class FloatPowSpec:
+    name: str
+    gamma: float
+    gamma_text: str
+    seg_bits: int
+    degree: int
+    coef: list[list[float]]
+    e_min: int             # binary exponents below -> 0 (gamma > 0) / clamped (gamma < 0 floored)
+    e_max: int
+    texp: list[float]      # 2^(E gamma) for E in e_min..e_max
+    zero_is_zero: bool
+
+
+def _float_pow_spec(name: str, gam: float, text: str, lo: float, hi: float) -> FloatPowSpec:
+    seg_bits, degree = 4, 3
+    n = 1 << seg_bits
+    coef = [list(approx.cheb_poly(lambda z, a=1 + i / n: (a + z) ** gam, 0.0, 1.0 / n, degree)) for i in range(n)]
+    e_max = math.floor(math.log2(hi)) + 1
+    if lo > 0:
+        e_min = math.floor(math.log2(lo)) - 1
+    else:
+        # below 2^e_min the value |e|^gam is < 2^-30: returned as 0
+        e_min = -int(math.ceil(30 / gam)) - 1
+    texp = [2.0 ** (e * gam) for e in range(e_min, e_max + 1)]
+    return FloatPowSpec(name, gam, text, seg_bits, degree, coef, e_min, e_max, texp, gam > 0)
+
+
+@dataclass
+class FloatTanhSpec:
+    w: int
+    degree: int
+    nseg: int
+    coef: list[list[float]]
+    sat: float
+
+
+def _float_tanh_spec(smax: float) -> FloatTanhSpec:
+    w, degree = 4, 3
+    h = 2.0 ** -w
+    s_sat = math.atanh(1.0 - 2.0 ** -24)
+    nseg = int(math.ceil(s_sat / h))
+    coef = [list(approx.cheb_poly(lambda z, a=i * h: np.tanh(a + z), 0.0, h, degree)) for i in range(nseg)]
+    return FloatTanhSpec(w, degree, nseg, coef, nseg * h)
