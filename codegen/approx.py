@@ -96,11 +96,15 @@ def design_poly(name: str, what: str, f, lo: float, hi: float, parity: str, targ
 
 
 def _rshift_round(p, s):
-    """Round-half-away-from-zero arithmetic right shift on numpy int64 (or Python ints)."""
+    """Round-to-nearest (ties up) arithmetic right shift on numpy int64: the C uq_mul."""
     if s <= 0:
         return p * (1 << -s)
-    h = 1 << (s - 1)
-    return (p + h + (p >> 63 if isinstance(p, np.ndarray) else (-1 if p < 0 else 0))) >> s
+    return (p + (1 << (s - 1))) >> s
+
+
+def _horner_shift(p, s):
+    """The C Horner step: floor(p / 2^32) (uq_mul_hi) at s = 32, else round to nearest."""
+    return p >> 32 if s == 32 else _rshift_round(p, s)
 
 
 def _rshift_round_pos(p, s):
@@ -133,6 +137,11 @@ class PowSpec:
     rel_err: float = 0.0
     zero_is_zero: bool = True      # gamma > 0: 0^gamma = 0
 
+    @property
+    def z_shift(self) -> int:
+        """z is kept in Q(30 + z_shift): Q32 when it fits, so each Horner step is one smull."""
+        return min(2, self.seg_bits)
+
     def eval(self, u: np.ndarray) -> np.ndarray:
         """Bit-exact model of the generated C (u: int64 array of raw inputs)."""
         u = np.asarray(u, dtype=np.int64)
@@ -145,11 +154,11 @@ class PowSpec:
         p = np.where((np.int64(1) << (p + 1)) <= v, p + 1, p)
         m = (v << (30 - p))                       # Q30 in [2^30, 2^31)
         seg = (m >> (30 - self.seg_bits)) & ((1 << self.seg_bits) - 1)
-        z = m - (np.int64(1) << 30) - (seg << (30 - self.seg_bits))
+        z = (m - (np.int64(1) << 30) - (seg << (30 - self.seg_bits))) << self.z_shift
         coef = np.array(self.coef, dtype=np.int64)
         y = coef[seg, self.degree]
         for k in range(self.degree - 1, -1, -1):
-            y = coef[seg, k] + _rshift_round(z * y, 30)
+            y = coef[seg, k] + _horner_shift(z * y, 30 + self.z_shift)
         pc = np.clip(p, self.p_min, self.p_max) - self.p_min
         tm = np.array(self.tmant, dtype=np.int64)[pc]
         ts = np.array(self.tshift, dtype=np.int64)[pc]
@@ -240,6 +249,11 @@ class TanhSpec:
     def seg_shift(self) -> int:
         return self.q_in - self.w
 
+    @property
+    def z_shift(self) -> int:
+        """z < 2^-w is kept in Q32 (one smull per Horner step) when w >= 2."""
+        return 32 - self.q_in if self.w >= 2 and self.q_in <= 32 else 0
+
     def eval(self, s: np.ndarray) -> np.ndarray:
         s = np.asarray(s, dtype=np.int64)
         a = np.abs(s)
@@ -247,11 +261,11 @@ class TanhSpec:
         sat = a >= self.sat_raw
         ac = np.where(sat, 0, a)
         seg = ac >> self.seg_shift
-        z = ac - (seg << self.seg_shift)
+        z = (ac - (seg << self.seg_shift)) << self.z_shift
         coef = np.array(self.coef, dtype=np.int64)
         y = coef[seg, self.degree]
         for k in range(self.degree - 1, -1, -1):
-            y = coef[seg, k] + _rshift_round(z * y, self.q_in)
+            y = coef[seg, k] + _horner_shift(z * y, self.q_in + self.z_shift)
         y = np.where(sat, one, y)
         return np.where(s < 0, -y, y)
 

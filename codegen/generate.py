@@ -34,11 +34,16 @@ def _g(v: float) -> str:
     return f"{v:.6g}"
 
 
-def design(cfg, arith: str = "fixed") -> Design:
+ROUNDINGS = ("nearest", "symmetric")
+
+
+def design(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
     if arith not in ARITHS:
         raise UserError(f"--arith: must be one of {', '.join(ARITHS)}, got {arith!r}")
     try:
-        return numeric.build_law(cfg, arith)
+        if rounding not in ROUNDINGS:
+            raise UserError(f"--rounding: must be one of {', '.join(ROUNDINGS)}, got {rounding!r}")
+        return numeric.build_law(cfg, arith, rounding)
     except ValueError as exc:
         raise UserError(f"numeric design failed for {cfg.source}: {exc}") from None
 
@@ -58,7 +63,8 @@ def _context(cfg, d: Design) -> dict:
                          "seg_bits": p.seg_bits, "coef": [[c_int(v) for v in row] for row in p.coef],
                          "ntab": len(p.tmant), "tab": [c_int(v) for v in p.tmant],
                          "shifts": [f"{v}u" for v in p.tshift], "p_min": p.p_min, "p_max": p.p_max,
-                         "raw_min": p.raw_min, "zero_is_zero": p.zero_is_zero,
+                         "raw_min": p.raw_min, "zero_is_zero": p.zero_is_zero, "z_shift": p.z_shift,
+                         "hmul": ("uq_mul_hi(z, y)" if p.z_shift + 30 == 32 else f"uq_mul(z, y, {30 + p.z_shift}u)"),
                          "horner": list(range(p.degree - 1, -1, -1))})
         else:
             pows.append({"name": p.name, "tname": tname, "gamma_text": p.gamma_text, "q_in": "float",
@@ -73,7 +79,9 @@ def _context(cfg, d: Design) -> dict:
         if fixed:
             tanh = {"nseg": t.nseg, "w": t.w, "degree": t.degree, "coef": [[c_int(v) for v in r] for r in t.coef],
                     "sat_raw": c_int(t.sat_raw), "sat_text": _g(t.sat_raw / 2.0 ** t.q_in), "one": c_int(1 << t.q_out),
-                    "shift": t.seg_shift, "q_in": t.q_in, "horner": list(range(t.degree - 1, -1, -1))}
+                    "shift": t.seg_shift, "q_in": t.q_in, "horner": list(range(t.degree - 1, -1, -1)),
+                    "z_shift": t.z_shift,
+                    "hmul": ("uq_mul_hi(z, y)" if t.q_in + t.z_shift == 32 else f"uq_mul(z, y, {t.q_in + t.z_shift}u)")}
         else:
             tanh = {"nseg": t.nseg, "w": t.w, "degree": t.degree, "coef": [[c_float(v) for v in r] for r in t.coef],
                     "sat": c_float(t.sat), "sat_text": _g(t.sat), "inv_h": c_float(2.0 ** t.w),
@@ -119,13 +127,13 @@ def _context(cfg, d: Design) -> dict:
         approx_rows=approx_rows, signal_rows=signal_rows,
         env_checks=[{"name": n, "raw": d.env_raw[n]} for n in numeric.WIRE],
         stmts=d.stmts, n_name=d.n_name, r_name=d.r_name, q_n=d.q_n, q_r=d.q_r, tau_shift=d.tau_shift,
-        tau_negate=d.tau_negate, d_name=d.float_d, tau_scale=c_float(2.0 ** d.q_tau),
+        tau_negate=d.tau_negate, d_name=d.float_d, tau_scale=c_float(2.0 ** d.q_tau), rounding=d.rounding,
     )
 
 
-def render(cfg, arith: str = "fixed") -> tuple[Design, dict[str, str]]:
+def render(cfg, arith: str = "fixed", rounding: str = "nearest") -> tuple[Design, dict[str, str]]:
     """The design and the law's file texts (name -> text), without writing anything."""
-    d = design(cfg, arith)
+    d = design(cfg, arith, rounding)
     ctx = _context(cfg, d)
     env = _env()
     files = {"uprise_law.h": env.get_template("uprise_law.h.j2").render(**ctx),
@@ -145,7 +153,10 @@ def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> di
         "envelope_raw": dict(d.env_raw, x_err=d.x_err_raw),
         "tau_limit_raw": d.tau_limit_raw,
         "theta_fall_raw": d.theta_fall_raw,
-        "rounding": "inputs: round half away from zero (host.claw.quantize); internal: round half away from zero",
+        "rounding": {"inputs": "half away from zero (host.claw.quantize)",
+                     "internal": ("to nearest, ties away from zero (exactly odd)" if d.rounding == "symmetric"
+                                  else "to nearest, ties up"),
+                     "tau": "to nearest, ties away from zero"},
         "error_bound_tau": (d.err_bound if d.arith == "fixed" else None),
         "saturating_ops": list(d.saturating),
         "approximations": {
@@ -168,11 +179,11 @@ def _write(path: Path, text: str) -> None:
     path.write_text(text, encoding="utf-8", newline="\n")
 
 
-def generate(cfg, out_dir: str | Path, arith: str = "fixed", proto: bool = True) -> Path:
+def generate(cfg, out_dir: str | Path, arith: str = "fixed", proto: bool = True, rounding: str = "nearest") -> Path:
     """Write the law, manifest.json and (if codegen.proto is importable) uprise_proto.h / uprise.dbc."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    d, files = render(cfg, arith)
+    d, files = render(cfg, arith, rounding)
     for stale in LAW_FILES:
         if stale not in files and (out / stale).exists():
             (out / stale).unlink()

@@ -51,6 +51,8 @@ class Node:
     q: int
     doc: str = ""
     const: float | None = None     # constants are folded into products/additions
+    pend: tuple | None = None      # lazy product (a, b) not yet emitted: folded into the add that uses it
+    emitted: bool = True
 
     @property
     def mag(self) -> float:
@@ -83,9 +85,14 @@ def _imul(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, float]
 
 
 class Builder:
-    def __init__(self, arith: str, prefix: str = "") -> None:
+    def __init__(self, arith: str, prefix: str = "", rounding: str = "nearest") -> None:
         assert arith in ("fixed", "float32")
+        assert rounding in ("nearest", "symmetric")
         self.arith = arith
+        self.sym = rounding == "symmetric"
+        self.mul_fn = "uq_mul_s" if self.sym else "uq_mul"
+        self.shr_fn = "uq_shr_s" if self.sym else "uq_shr"
+        self._cse: dict[tuple[str, str], Node] = {}
         self.fixed = arith == "fixed"
         self.stmts: list[Stmt] = []
         self.nodes: list[Node] = []
@@ -94,6 +101,13 @@ class Builder:
         self._n = 0
 
     # -- plumbing --------------------------------------------------------------------
+    def _emit_stmt(self, node: Node, expr: str, comment: str = "") -> None:
+        if self.fixed:
+            rng = f"[{node.lo:.6g}, {node.hi:.6g}] +-{node.err:.2g} Q{node.q}"
+            self.stmts.append(Stmt("int32_t", node.name, expr, f"{comment}  {rng}".strip()))
+        else:
+            self.stmts.append(Stmt("float", node.name, expr, comment))
+
     def _emit(self, node: Node, expr: str, comment: str = "") -> Node:
         if self.fixed:
             rng = f"[{node.lo:.6g}, {node.hi:.6g}] +-{node.err:.2g} Q{node.q}"
@@ -123,29 +137,44 @@ class Builder:
         if a.const is not None:
             raw = int(round(a.const * 2.0 ** q))
             return c_int(raw), abs(raw / 2.0 ** q - a.const)
+        if a.pend is not None and not a.emitted:
+            return self._product_expr(a, q)
         if a.q == q:
             return a.name, 0.0
         if a.q > q:
-            return f"uq_shr({a.name}, {a.q - q}u)", 0.5 * 2.0 ** -q
+            return f"{self.shr_fn}({a.name}, {a.q - q}u)", 0.5 * 2.0 ** -q
         k = q - a.q
         return (f"uq_shl({a.name}, {k}u)" if k <= 30 else f"uq_shl64({a.name}, {k}u)"), 0.0
 
     def _fl(self, a: Node) -> str:
-        return c_float(a.const) if a.const is not None else a.name
+        return c_float(a.const) if a.const is not None else self.use(a).name
+
+    def _flx(self, a: Node) -> str:
+        """Float operand of an addition: a pending product is written inline."""
+        if a.pend is not None and not a.emitted:
+            return self._product_expr(a, 0)[0]
+        return self._fl(a)
 
     # -- arithmetic ------------------------------------------------------------------
-    def add(self, a: Node, b: Node, name: str, sub: bool = False, doc: str = "", min_q: int | None = None) -> Node:
+    def add(self, a: Node, b: Node, name: str, sub: bool = False, doc: str = "", min_q: int | None = None,
+            force_q: int | None = None) -> Node:
         blo, bhi = (-b.hi, -b.lo) if sub else (b.lo, b.hi)
         lo, hi = a.lo + blo, a.hi + bhi
         n, sat = self._node(name, lo, hi, a.err + b.err, min_q)
         op = "-" if sub else "+"
         if not self.fixed:
-            return self._emit(n, f"{self._fl(a)} {op} {self._fl(b)}", doc)
+            return self._emit(n, f"{self._flx(a)} {op} {self._flx(b)}", doc)
         q = n.q
         if not sat:
             for o in (a, b):
                 if o.const is None:
                     q = min(q, fit_q(o.mag))
+            for o in (a, b):
+                if o.const is None and self._hi_q(o, q) != q:
+                    q = self._hi_q(o, q)
+                    break
+            if force_q is not None and force_q <= q:
+                q = force_q
             n.q = q
         ea, ra = self._align(a, q)
         eb, rb = self._align(b, q)
@@ -159,41 +188,113 @@ class Builder:
     def sub(self, a: Node, b: Node, name: str, doc: str = "", min_q: int | None = None) -> Node:
         return self.add(a, b, name, sub=True, doc=doc, min_q=min_q)
 
-    def mul(self, a: Node, b: Node, name: str, doc: str = "", min_q: int | None = None) -> Node:
+    def mul(self, a: Node, b: Node, name: str, doc: str = "", min_q: int | None = None, lazy: bool = True) -> Node:
+        """a * b. Lazy (default): the product is emitted inside the one addition that uses it,
+        rounded straight to the sum's format (no extra shift); any other use emits it."""
         if a.const is not None and b.const is None:
             a, b = b, a
-        lo, hi = _imul((a.lo, a.hi), (b.lo, b.hi))
-        ma, mb = max(abs(a.lo), abs(a.hi)), max(abs(b.lo), abs(b.hi))
-        if b.const is not None:
-            # Quantise the constant at its best format; its quantisation error counts.
-            qb = fit_q(abs(b.const))
-            braw = int(round(b.const * 2.0 ** qb))
-            eb = abs(braw / 2.0 ** qb - b.const)
-            err = ma * eb + mb * a.err + a.err * eb
-            n, sat = self._node(name, lo, hi, err, min_q)
-            if not self.fixed:
-                return self._emit(n, f"{a.name} * {c_float(b.const)}", doc)
-            bexpr, bq = c_int(braw), qb
+        self.use(a)
+        if b.const is None:
+            self.use(b)
+        key = (a.name, b.name if b.const is None else repr(b.const))
+        if key in self._cse:
+            n = self._cse[key]
+            self.use(n)
+            return n
+        if a is b or (a.name == b.name and b.const is None):
+            m = max(abs(a.lo), abs(a.hi))
+            lo, hi = (0.0 if a.lo <= 0 <= a.hi else min(a.lo * a.lo, a.hi * a.hi)), m * m
         else:
-            err = ma * b.err + mb * a.err + a.err * b.err
-            n, sat = self._node(name, lo, hi, err, min_q)
-            if not self.fixed:
-                return self._emit(n, f"{a.name} * {b.name}", doc)
-            bexpr, bq = b.name, b.q
-        s = a.q + bq - n.q
-        if s > 62:
-            raise ValueError(f"{name}: product shift {s} out of range")
-        if s >= 1:
-            n.err += 0.5 * 2.0 ** -n.q
+            lo, hi = _imul((a.lo, a.hi), (b.lo, b.hi))
+        ma, mb = max(abs(a.lo), abs(a.hi)), max(abs(b.lo), abs(b.hi))
+        eb = b.err
+        if b.const is not None:
+            qb = fit_q(abs(b.const))
+            eb = abs(int(round(b.const * 2.0 ** qb)) / 2.0 ** qb - b.const)
+        err = ma * eb + mb * a.err + a.err * eb
+        n, sat = self._node(name, lo, hi, err, min_q)
+        n.doc = doc
+        n.pend = (a, b)
+        n.emitted = False
         if sat:
             self.saturating.append(n.name)
-            return self._emit(n, f"uq_mul_sat({a.name}, {bexpr}, {s}, &ovf)", doc + " (saturating: not proven)")
+            n.pend, n.emitted = None, True
+            qb = fit_q(abs(b.const)) if b.const is not None else b.q
+            expr = f"uq_mul_sat({a.name}, {self._bexpr(b, qb)}, {a.q + qb - n.q}, &ovf)"
+            n.err += 0.5 * 2.0 ** -n.q
+            return self._emit(n, expr, doc + " (saturating: not proven)")
+        self._cse[key] = n
+        if not lazy:
+            self.use(n)
+        return n
+
+    def _bexpr(self, b: Node, qb: int | None) -> str:
+        if b.const is None:
+            return b.name
+        return c_int(int(round(b.const * 2.0 ** qb)))
+
+    def _const_q(self, c: float, qa: int, q: int, ma: float = 0.0) -> int:
+        """Format of a constant factor: its best one, or one making the product shift 32
+        (the result is then the high word of smull: one instruction) if the coarser constant
+        adds at most half an LSB of the result (|a| max * quantum/2 <= 2^-q / 2)."""
+        best = fit_q(abs(c))
+        want = 32 + q - qa
+        if self.sym:
+            return best
+        if want <= best and (want >= best - 3 or ma * 2.0 ** -want <= 2.0 ** -q):
+            return want
+        return best
+
+    def _hi_q(self, n: Node, q: int) -> int:
+        """A format at most 2 bits coarser than q that makes the var*var product n a high word."""
+        if self.sym or not self.fixed or n.pend is None or n.emitted:
+            return q
+        a, b = n.pend
+        if b.const is not None:
+            return q
+        cand = a.q + b.q - 32
+        return cand if q - 2 <= cand <= q else q
+
+    def _product_expr(self, n: Node, q: int) -> tuple[str, float]:
+        """The pending product n = a * b at Q q, and the rounding error of that."""
+        a, b = n.pend
+        n.emitted = True             # consumed: a second use would be a generator bug
+        n.pend = ("consumed",)
+        if not self.fixed:
+            return f"{a.name} * {self._fl(b)}", 0.0
+        if b.const is not None:
+            ma = max(abs(a.lo), abs(a.hi)) + a.err
+            qb = self._const_q(b.const, a.q, q, ma)
+            braw = int(round(b.const * 2.0 ** qb))
+            bexpr = c_int(braw)
+            # the constant's quantisation error at this format (replaces the best-format one)
+            n.err += ma * abs(braw / 2.0 ** qb - b.const)
+        else:
+            qb, bexpr = b.q, b.name
+        s = a.q + qb - q
+        if s > 62:
+            raise ValueError(f"{n.name}: product shift {s} out of range")
+        if s == 32 and not self.sym:
+            return f"uq_mul_hi({a.name}, {bexpr})", 2.0 ** -q
         if s >= 1:
-            return self._emit(n, f"uq_mul({a.name}, {bexpr}, {s}u)", doc)
-        return self._emit(n, f"uq_mul_shl({a.name}, {bexpr}, {-s}u)", doc)
+            return f"{self.mul_fn}({a.name}, {bexpr}, {s}u)", 0.5 * 2.0 ** -q
+        return f"uq_mul_shl({a.name}, {bexpr}, {-s}u)", 0.0
+
+    def use(self, n: Node) -> Node:
+        """Make sure n exists as a C variable (emit a pending product at its own format)."""
+        if n.pend is not None and n.pend == ("consumed",):
+            raise ValueError(f"{n.name}: product already folded into an addition, used again")
+        if n.pend is not None and not n.emitted:
+            n.q = self._hi_q(n, n.q)
+            expr, r = self._product_expr(n, n.q)
+            n.pend = None
+            n.err += r
+            self._emit(n, expr, n.doc)
+        return n
 
     def requant(self, a: Node, name: str, doc: str = "") -> Node:
         """a in the best format for its range (an exact left shift, or a rounding right shift)."""
+        self.use(a)
         n = Node(self.prefix + name, a.lo, a.hi, a.err, fit_q(a.mag))
         if not self.fixed:
             return self._emit(n, a.name, doc)
@@ -202,10 +303,12 @@ class Builder:
         return self._emit(n, expr, doc)
 
     def neg(self, a: Node, name: str, doc: str = "") -> Node:
+        self.use(a)
         n = Node(self.prefix + name, -a.hi, -a.lo, a.err, a.q)
         return self._emit(n, f"-{a.name}", doc)
 
     def abs(self, a: Node, name: str, doc: str = "") -> Node:
+        self.use(a)
         lo = 0.0 if a.lo <= 0 <= a.hi else min(abs(a.lo), abs(a.hi))
         n = Node(self.prefix + name, lo, max(abs(a.lo), abs(a.hi)), a.err, a.q)
         if not self.fixed:
@@ -213,6 +316,7 @@ class Builder:
         return self._emit(n, f"({a.name} < 0 ? -{a.name} : {a.name})", doc)
 
     def maxc(self, a: Node, v: float, name: str, doc: str = "") -> Node:
+        self.use(a)
         n = Node(self.prefix + name, max(a.lo, v), max(a.hi, v), a.err, a.q)
         if not self.fixed:
             return self._emit(n, f"({a.name} < {c_float(v)} ? {c_float(v)} : {a.name})", doc)
@@ -221,23 +325,36 @@ class Builder:
         return self._emit(n, f"({a.name} < {c_int(raw)} ? {c_int(raw)} : {a.name})", doc)
 
     def copysign(self, mag: Node, sgn: Node, name: str, doc: str = "") -> Node:
+        self.use(mag)
+        self.use(sgn)
         m = max(abs(mag.lo), abs(mag.hi))
         n = Node(self.prefix + name, -m, m, mag.err, mag.q)
         zero = "0.0f" if not self.fixed else "0"
         return self._emit(n, f"({sgn.name} < {zero} ? -{mag.name} : {mag.name})", doc)
 
     def call(self, fn: str, arg: Node, name: str, lo: float, hi: float, err: float, q: int, doc: str = "") -> Node:
+        self.use(arg)
         n = Node(self.prefix + name, lo, hi, err, q)
         return self._emit(n, f"{fn}({arg.name})", doc)
 
     def poly(self, spec: approx.PolySpec, x: Node, name: str, doc: str = "") -> Node:
         """Horner in x^2 (odd: times x); the approximation error is added at the end."""
-        x2 = self.mul(x, x, f"{name}_x2")
+        x2 = self.use(self.mul(x, x, f"x2_{x.name}"))
         terms = spec.terms
+        # Formats of the partial sums chosen so that every x^2 * p step is a high word
+        # (shift 32): Q_k = Q_{k+1} - (32 - Q(x^2)), starting from the best format of p_0.
+        # Each is checked to fit by the add (force_q is only taken when it does).
+        p0_mag = sum(abs(t) * (x2.hi ** i) for i, t in enumerate(terms)) + 1e-9
+        step = 32 - x2.q
+        forced = {0: fit_q(p0_mag)}
+        for k in range(1, len(terms)):
+            forced[k] = forced[k - 1] + step
         y = self.const(terms[-1])
         for k in range(len(terms) - 2, -1, -1):
-            t = self.mul(x2, y, f"{name}_h{k}") if y.const is None else self.mul(x2, y, f"{name}_h{k}")
-            y = self.add(self.const(terms[k]), t, f"{name}_p{k}")
+            t = self.mul(x2, y, f"{name}_h{k}")
+            last = k == 0 and spec.parity == "even"
+            y = self.add(self.const(terms[k]), t, name if last else f"{name}_p{k}", doc=doc if last else "",
+                         force_q=forced[k] if not self.sym else None)
         if spec.parity == "odd":
             y = self.mul(x, y, name, doc)
         # the exact function's range and the approximation error
@@ -275,6 +392,7 @@ class Design:
     saturating: list[str]
     err_bound: float                # worst-case |tau_C - tau_exact| (N m), before the clip
     notes: list[str] = field(default_factory=list)
+    rounding: str = "nearest"
     float_n: str = ""
     float_d: str = ""
     tau_negate: bool = True         # fixed: tau = -N R (D > 0) or +N R (R = 1/|D|, D < 0)
@@ -302,7 +420,14 @@ def _pow_text(num: int, den: int) -> str:
     return f"{num}/{den}" if den != 1 else f"{num}"
 
 
-def build_law(cfg, arith: str = "fixed") -> Design:
+# Worst-case error targets of the polynomials (absolute, on their outputs). tau is at most ~25x
+# as sensitive to any of them (cos(psi) through b, det and D is the largest), so each adds at
+# most ~1e-5 N m; theta_d also feeds the singular |e3|^(rho-1) when rho < 1: tighter.
+POLY_TARGET = 2.0 ** -22
+THETA_D_TARGET = 2.0 ** -25
+
+
+def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
     from host.model import Coeffs, theta_s
 
     g = cfg.controller
@@ -315,7 +440,7 @@ def build_law(cfg, arith: str = "fixed") -> Design:
                  "theta": env.theta, "thetadot": env.thetadot, "phi": env.phi}
     env_raw = {n: int(math.floor(env_bound[n] * 2.0 ** qin[n])) for n in WIRE}
     x_err_raw = int(math.floor(env.x_err * 2.0 ** qin["x"]))
-    b = Builder(arith)
+    b = Builder(arith, rounding=rounding)
     fx = b.fixed
     polys: list[approx.PolySpec] = []
     pows: list[approx.PowSpec] = []
@@ -344,13 +469,13 @@ def build_law(cfg, arith: str = "fixed") -> Design:
     # ---- trigonometry (polynomials; domains from the envelope) ----------------------
     psi_max = env.theta + env.phi
     psi = b.add(th, ph, "psi", doc="theta + phi")
-    tgt = 2.0 ** -27
+    tgt = POLY_TARGET
     sp = approx.design_poly("sin_psi", "sin(theta+phi)", np.sin, -psi_max, psi_max, "odd", tgt)
     cp = approx.design_poly("cos_psi", "cos(theta+phi)", np.cos, -psi_max, psi_max, "even", tgt)
     st = approx.design_poly("sin_th", "sin(theta)", np.sin, -env.theta, env.theta, "odd", tgt)
     ratio = k.slope_ratio
     tdp = approx.design_poly("theta_d", "theta_d = asin(r (m_p+m_w)/(m_p l) sin(phi))",
-                             lambda p: np.arcsin(ratio * np.sin(p)), -env.phi, env.phi, "odd", 2.0 ** -28)
+                             lambda p: np.arcsin(ratio * np.sin(p)), -env.phi, env.phi, "odd", THETA_D_TARGET)
     sph = approx.design_poly("sin_ph", "sin(phi)", np.sin, -env.phi, env.phi, "odd", tgt)
     polys += [sp, cp, st, tdp, sph]
     sps = b.poly(sp, psi, "sps", "sin(psi)")
@@ -437,6 +562,7 @@ def build_law(cfg, arith: str = "fixed") -> Design:
             th_s = b.call("uprise_tanh", S, "tS", -1.0, 1.0, 0.0, 0, "tanh(S)")
     else:
         # sign(S): exact, as the reference's np.sign (0 at 0)
+        b.use(S)
         n = Node("tS", -1.0, 1.0, 0.0, 30)
         if fx:
             th_s = b._emit(n, "(S > 0 ? INT32_C(1073741824) : (S < 0 ? -INT32_C(1073741824) : 0))", "sign(S)")
@@ -495,7 +621,7 @@ def build_law(cfg, arith: str = "fixed") -> Design:
                   funcs=funcs, stmts=b.stmts, nodes=b.nodes, polys=polys, pows=pows, tanh=tanh_spec,
                   recip=recip_spec, n_name=n_name, r_name=r_name, q_n=q_n, q_r=q_r, tau_shift=tau_shift,
                   saturating=b.saturating, err_bound=err_bound, notes=notes, probes=probes,
-                  float_n=N.name, float_d=D.name, tau_negate=not negD)
+                  float_n=N.name, float_d=D.name, tau_negate=not negD, rounding=rounding)
 
 
 # ---- float32 variants of the table helpers (same segmentation, float tables) -----------

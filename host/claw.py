@@ -263,11 +263,20 @@ def quantize(arr, q) -> np.ndarray:
     return np.clip(r, -INT32_MAX, INT32_MAX).astype(np.int32)
 
 
+def generator_hash() -> str:
+    """Hash of the generator's code and templates: a changed generator regenerates."""
+    h = hashlib.sha256()
+    cg = ROOT / "codegen"
+    for p in sorted([*cg.glob("*.py"), *(cg / "templates").glob("uprise_law*.j2"), *(cg / "templates").glob("uprise_fix*.j2")]):
+        h.update(p.name.encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()
+
+
 def generated_dir(cfg, arith: str = "fixed") -> Path:
     """Generate the law for cfg into build/claw/gen/<digest>-<arith> (cached by content)."""
     from codegen.generate import generate
 
-    d = BUILD_DIR / "claw" / "gen" / f"{cfg.digest()[:20]}-{arith}"
+    d = BUILD_DIR / "claw" / "gen" / f"{cfg.digest()[:16]}-{generator_hash()[:12]}-{arith}"
     if not (d / "manifest.json").exists():
         tmp = d.with_name(d.name + f".tmp{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
