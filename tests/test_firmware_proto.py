@@ -171,3 +171,94 @@ def test_matches_hil_framing_if_present():
     except TypeError:
         pytest.skip("hil.framing.encode takes a different argument shape")
     assert bytes(theirs) == packet(recs)
+
+
+# ---- shared by test_firmware_build.py and test_firmware_pil.py ----
+
+def law_dir_or_skip(tmp_factory):
+    """A generated law folder: $UPRISE_LAW_DIR, else `codegen generate` into a temp folder."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = os.environ.get("UPRISE_LAW_DIR")
+    if env:
+        return Path(env)
+    out = tmp_factory.mktemp("law")
+    try:
+        import codegen.generate as gen  # noqa: F401
+    except ImportError:
+        pytest.skip("no generated law: codegen.generate not in the repo yet (or set UPRISE_LAW_DIR)")
+    res = subprocess.run([sys.executable, "-m", "codegen.generate", "--out", str(out)],
+                         capture_output=True, text=True)
+    if res.returncode != 0:
+        pytest.skip(f"codegen generate failed: {(res.stderr or res.stdout).strip()[-200:]}")
+    return out
+
+
+def law_define(law_dir, name):
+    import re
+    from pathlib import Path
+
+    text = (Path(law_dir) / "uprise_law.h").read_text() + (Path(law_dir) / "uprise_proto.h").read_text()
+    m = re.search(rf"#define\s+{name}\s+\(?\s*(-?(?:0x[0-9a-fA-F]+|\d+))[uUlL]*", text)
+    assert m, f"{name} not found in the law headers"
+    return int(m.group(1), 0)
+
+
+def run_script(port, script, window=3, timeout_s=5.0):
+    """Send script items [(wire, expects_torque)] keeping <= window requests in flight.
+    Returns (torques [(seq, flags, fault, tau)] in reply order, statuses [...])."""
+    import time
+
+    rd = PacketReader(port)
+    torques, statuses = [], []
+    i = outstanding = 0
+    expected = sum(1 for _, e in script if e)
+    last = time.monotonic()
+    while len(torques) < expected:
+        while i < len(script) and outstanding < window:
+            wire, expects = script[i]
+            port.write(wire)
+            outstanding += 1 if expects else 0
+            i += 1
+            if not expects:
+                break  # let a bad packet be consumed on its own
+        got = False
+        for recs in rd.packets(0.002):
+            for rid, d in recs:
+                if rid == ID_TORQUE:
+                    torques.append(unpack_torque(d))
+                    outstanding -= 1
+                    got = True
+                elif rid == ID_STATUS:
+                    statuses.append(unpack_status(d))
+        if got:
+            last = time.monotonic()
+        elif time.monotonic() - last > timeout_s:
+            raise TimeoutError(f"no TORQUE for {timeout_s} s after {len(torques)}/{expected} replies")
+    return torques, statuses
+
+
+def make_script(n, theta_fall, seed=7):
+    """n requests mixing plausible states, extremes, falls, resets, incomplete steps and
+    bad-CRC packets. Returns [(wire, expects_torque)]."""
+    rng = random.Random(seed)
+    states = random_states(n, seed)
+    script = []
+    for k, st in enumerate(states):
+        r = rng.random()
+        st = list(st)
+        cmd = 1 if rng.random() < 0.2 else 0
+        if r < 0.03:  # a fall: latches until a cmd=1 step
+            st[2] = rng.choice([theta_fall + 1, -theta_fall - 1, 2**31 - 1, -2**31])
+            cmd = 0
+        if r > 0.97:
+            script.append((packet(step_records(k, st, cmd), corrupt_crc=True), False))
+        elif 0.94 < r <= 0.97:
+            parts = tuple(sorted(rng.sample(range(4), rng.randint(0, 3))))
+            script.append((packet(step_records(k, st, cmd, parts=parts)), True))
+        else:
+            script.append((packet(step_records(k, st, cmd)), True))
+    return script

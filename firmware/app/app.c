@@ -91,7 +91,10 @@ void app_init(uint8_t boot_fault)
 void app_on_bad_frame(void)
 {
     g.bad_frames++;
-    g.transient = (uint8_t)UPRISE_FAULT_BAD_FRAME;
+    /* Garbage after a timeout is still "no COMMIT": TIMEOUT stays the reported cause. */
+    if (g.transient != UPRISE_FAULT_TIMEOUT) {
+        g.transient = (uint8_t)UPRISE_FAULT_BAD_FRAME;
+    }
     status_if_changed();
 }
 

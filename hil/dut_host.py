@@ -1,0 +1,130 @@
+"""Device under test: the firmware's Linux host port (firmware/hostport) as a process.
+
+``HostDut(exe).start(link)`` runs ``uprise-fw-host`` on a pty (``link="pty"``, the
+default) or a SocketCAN interface (``link="socketcan:vcan0"`` or ``"can0"``) and returns
+what the harness needs: ``{"pty": "/dev/pts/N"}`` or ``{"can": "vcan0"}``, plus the
+link spec for hil.links.parse_link under ``"spec"``. ``launch()`` is the context manager
+hil/cmd_run.py uses: it builds the host port from a law folder and yields the spec.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+from host.errors import UserError
+
+START_TIMEOUT_S = 5.0
+
+
+class HostDut:
+    def __init__(self, exe: str | os.PathLike):
+        self.exe = Path(exe)
+        if not self.exe.is_file() or not os.access(self.exe, os.X_OK):
+            raise UserError(f"host-port firmware {self.exe} not found: build it with "
+                            f"codegen.firmware.build_hostport(LAW_DIR, OUT_DIR)")
+        self.proc: subprocess.Popen | None = None
+        self.info: dict = {}
+
+    def start(self, link: str | None = "pty") -> dict:
+        if self.proc is not None:
+            raise UserError("host DUT already running")
+        link = link or "pty"
+        if link == "pty":
+            args, want = ["--pty"], "PTY"
+        elif link.startswith("serial:"):
+            args, want = ["--serial", link.partition(":")[2]], "SERIAL"
+        else:
+            iface = link.partition(":")[2] if link.startswith("socketcan:") else link
+            if not iface or "/" in iface:
+                raise UserError(f"bad host DUT link {link!r}: use pty, serial:PATH or socketcan:IFACE")
+            args, want = ["--can", iface], "CAN"
+        self.proc = subprocess.Popen([str(self.exe), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, bufsize=1)
+        line = self._first_line()
+        if not line.startswith(want + " "):
+            err = self._stop_and_stderr()
+            raise UserError(f"host DUT did not start: {err or line or 'no output'}")
+        value = line.split(" ", 1)[1].strip()
+        if want == "PTY":
+            self.info = {"pty": value, "spec": f"serial:{value}"}
+        elif want == "SERIAL":
+            self.info = {"serial": value, "spec": f"serial:{value}"}
+        else:
+            self.info = {"can": value, "spec": f"socketcan:{value}"}
+        return self.info
+
+    def _first_line(self) -> str:
+        assert self.proc is not None and self.proc.stdout is not None
+        ready, _, _ = select.select([self.proc.stdout], [], [], START_TIMEOUT_S)
+        return self.proc.stdout.readline().strip() if ready else ""
+
+    def _stop_and_stderr(self) -> str:
+        assert self.proc is not None
+        if self.proc.poll() is None:
+            self.proc.kill()
+        _, err = self.proc.communicate(timeout=5)
+        self.proc = None
+        return (err or "").strip().splitlines()[-1] if (err or "").strip() else ""
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self) -> int | None:
+        """SIGTERM (the firmware exits cleanly), then SIGKILL after 2 s. Returns the exit code."""
+        if self.proc is None:
+            return None
+        p, self.proc = self.proc, None
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=2)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for f in (p.stdout, p.stderr):
+            if f:
+                f.close()
+        return p.returncode
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+def _law_dir_or_generate(law_dir, config, tmp: Path) -> Path:
+    if law_dir:
+        return Path(law_dir)
+    try:
+        from codegen import generate  # type: ignore[attr-defined]
+    except ImportError:
+        raise UserError("the firmware DUT needs a generated law: pass --law DIR "
+                        "(from `codegen generate --out DIR`)") from None
+    out = tmp / "law"
+    generate.generate(config, out) if config is not None else generate.generate(out_dir=out)
+    return out
+
+
+@contextlib.contextmanager
+def launch(link: str | None = None, law_dir=None, config=None):
+    """Build the host port for ``law_dir`` and run it; yields a hil link spec."""
+    from codegen.firmware import build_hostport
+
+    tmp = Path(tempfile.mkdtemp(prefix="uprise-dut-host-"))
+    try:
+        law = _law_dir_or_generate(law_dir, config, tmp)
+        exe = build_hostport(law, tmp / "build")
+        with HostDut(exe) as dut:
+            info = dut.start(link or "pty")
+            time.sleep(0.05)  # the boot STATUS is written before the harness opens the pty
+            yield info["spec"]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,217 @@
+"""codegen.firmware: STM32 images build warning-free within budget; the host port builds
+and behaves per docs/interfaces.md s.3 (fault paths), without any emulator."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import time
+
+import pytest
+import serial
+
+from test_firmware_proto import (FAULT, ID_STATUS, ID_TORQUE, PacketReader, law_define, law_dir_or_skip,
+                                 packet, step_records, unpack_status, unpack_torque)
+
+from codegen import firmware
+from host.errors import UserError
+
+HAVE_ARM = shutil.which("arm-none-eabi-gcc") is not None
+needs_arm = pytest.mark.skipif(not HAVE_ARM, reason="arm-none-eabi-gcc missing (apt-get install gcc-arm-none-eabi)")
+
+
+@pytest.fixture(scope="module")
+def law_dir(tmp_path_factory):
+    return law_dir_or_skip(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def images(law_dir, tmp_path_factory):
+    if not HAVE_ARM:
+        pytest.skip("arm-none-eabi-gcc missing (apt-get install gcc-arm-none-eabi)")
+    out = tmp_path_factory.mktemp("fw")
+    return {b: firmware.build_stm32(law_dir, out, board=b) for b in firmware.BOARDS}
+
+
+@pytest.mark.arm
+@needs_arm
+@pytest.mark.parametrize("board", sorted(firmware.BOARDS))
+def test_board_builds_within_budget(images, board):
+    rep = images[board]
+    print("\n" + rep.summary())
+    for f in (rep.elf, rep.bin, rep.hex, rep.map, rep.report):
+        assert os.path.getsize(f) > 0, f
+    assert rep.flash_bytes <= rep.flash_budget
+    assert rep.ram_bytes <= rep.ram_budget
+    assert 0 < rep.stack_worst <= rep.stack_reserved, rep.stack_detail
+    assert rep.within_budget
+    # the BIN is the flash image: vectors + text + data
+    assert abs(os.path.getsize(rep.bin) - rep.flash_bytes) < 16
+
+
+@pytest.mark.arm
+@needs_arm
+@pytest.mark.parametrize("board", ["f100", "f103"])
+def test_m3_image_has_no_float_library_calls(images, board):
+    nm = subprocess.run(["arm-none-eabi-nm", images[board].elf], capture_output=True, text=True, check=True).stdout
+    bad = [ln.split()[-1] for ln in nm.splitlines()
+           if ln.split() and (ln.split()[-1].startswith("__aeabi_f") or ln.split()[-1].startswith("__aeabi_d"))]
+    assert bad == [], f"soft-float calls in the Cortex-M3 image: {bad}"
+    assert images[board].float_calls == []
+
+
+@pytest.mark.arm
+@needs_arm
+def test_vector_table_and_entry(images):
+    from elftools.elf.elffile import ELFFile
+
+    for board, rep in images.items():
+        with open(rep.elf, "rb") as f:
+            elf = ELFFile(f)
+            sym = {s.name: s["st_value"] for s in elf.get_section_by_name(".symtab").iter_symbols()}
+            vec = elf.get_section_by_name(".isr_vector")
+            assert vec["sh_addr"] == 0x08000000, board
+            sp, reset = int.from_bytes(vec.data()[0:4], "little"), int.from_bytes(vec.data()[4:8], "little")
+            assert sp == sym["_estack"] and sp % 8 == 0
+            assert reset == sym["Reset_Handler"] | 1, "reset vector must be a Thumb address"
+            assert elf.get_section_by_name(".bss")["sh_type"] == "SHT_NOBITS"
+
+
+def test_missing_toolchain_is_one_line(tmp_path, monkeypatch, law_dir):
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with pytest.raises(firmware.ToolchainMissing) as exc:
+        firmware.build_stm32(law_dir, tmp_path / "out", board="f405")
+    msg = str(exc.value)
+    assert "\n" not in msg and "gcc-arm-none-eabi" in msg and "libnewlib-arm-none-eabi" in msg
+    assert isinstance(exc.value, UserError)
+
+
+def test_bad_inputs_are_one_line_errors(tmp_path, law_dir):
+    with pytest.raises(UserError, match="unknown board 'f999'"):
+        firmware.build_stm32(law_dir, tmp_path, board="f999")
+    with pytest.raises(UserError, match="missing uprise_law.h, uprise_law.c, uprise_proto.h"):
+        firmware.build_hostport(tmp_path, tmp_path / "out")
+    with pytest.raises(UserError, match="bad optimisation"):
+        firmware.build_stm32(law_dir, tmp_path, opt="-O9; rm -rf /")
+
+
+def test_stack_analysis_rejects_recursion(tmp_path):
+    ci = tmp_path / "x.ci"
+    ci.write_text('node: { title: "main" label: "main\\nx.c:1:5\\n8 bytes (static)" }\n'
+                  'node: { title: "f" label: "f\\nx.c:2:5\\n16 bytes (static)" }\n'
+                  'edge: { sourcename: "main" targetname: "f" }\nedge: { sourcename: "f" targetname: "f" }\n')
+    with pytest.raises(UserError, match="recursion"):
+        firmware.stack_report([ci], 32)
+    ci.write_text('node: { title: "main" label: "main\\nx.c:1:5\\n8 bytes (static)" }\n'
+                  'node: { title: "f" label: "f\\nx.c:2:5\\n16 bytes (static)" }\n'
+                  'edge: { sourcename: "main" targetname: "f" }\n')
+    assert firmware.stack_report([ci], 32)["main"] == 24
+
+
+# ---------------------------------------------------------------- host port (no emulator)
+
+@pytest.fixture(scope="module")
+def host_exe(law_dir, tmp_path_factory):
+    return firmware.build_hostport(law_dir, tmp_path_factory.mktemp("hostport"))
+
+
+@pytest.fixture
+def host(host_exe):
+    from hil.dut_host import HostDut
+
+    dut = HostDut(host_exe)
+    info = dut.start("pty")
+    port = serial.Serial(info["pty"], timeout=0.01)
+    yield port, PacketReader(port)
+    port.close()
+    assert dut.stop() == 0, "SIGTERM must give a clean exit"
+
+
+def torque(rd):
+    return unpack_torque(rd.until(lambda r: r[0] == ID_TORQUE)[-1][1])
+
+
+def status_with(rd, fault, timeout_s=2.0):
+    return unpack_status(rd.until(lambda r: r[0] == ID_STATUS and r[1][0] == fault, timeout_s)[-1][1])
+
+
+ZERO = (0,) * 8
+
+
+def test_host_step_and_fault_paths(host, law_dir):
+    port, rd = host
+    fall = law_define(law_dir, "UPRISE_THETA_FALL")
+    port.write(packet(step_records(1, ZERO)))
+    assert torque(rd) == (1, 0, FAULT["NONE"], 0)
+
+    # bad CRC: dropped whole, STATUS announces BAD_FRAME, next valid step clears it
+    port.write(packet(step_records(2, ZERO), corrupt_crc=True))
+    st = status_with(rd, FAULT["BAD_FRAME"])
+    assert st[1] == 2 and st[4] >= 1  # mode FAULT, bad_frames counted
+    port.write(packet(step_records(3, ZERO)))
+    assert torque(rd)[2] == FAULT["NONE"]
+
+    # incomplete: STATE_TH missing -> zero torque, INCOMPLETE (self-clearing)
+    port.write(packet(step_records(4, ZERO, parts=(0, 2, 3))))
+    assert torque(rd) == (4, 0, FAULT["INCOMPLETE"], 0)
+
+    # wrong length, unknown id, bad cmd: BAD_FRAME
+    port.write(packet([(0x120, b"\x01\x02\x03")]))
+    status_with(rd, FAULT["BAD_FRAME"])
+    port.write(packet(step_records(5, ZERO)))
+    assert torque(rd)[2] == FAULT["NONE"]
+    port.write(packet([(0x7FF, bytes(8))]))
+    status_with(rd, FAULT["BAD_FRAME"])
+    port.write(packet(step_records(6, ZERO, cmd=7)))  # cmd 7 is no command: no step at all
+    port.write(packet(step_records(7, ZERO)))
+    assert torque(rd)[0] == 7
+
+    # fall: latches through valid steps until cmd = 1
+    port.write(packet(step_records(8, (0, 0, fall + 1, 0, 0, 0, 0, 0))))
+    seq, _flags, fault, tau = torque(rd)
+    assert (seq, fault, tau) == (8, FAULT["FALL"], 0)
+    port.write(packet(step_records(9, ZERO)))
+    t9 = torque(rd)
+    assert t9[2] == FAULT["FALL"] and t9[3] == 0
+    port.write(packet(step_records(10, ZERO, cmd=1)))
+    assert torque(rd)[2] == FAULT["NONE"]
+
+
+def test_host_fall_reply_exact(host, law_dir):
+    port, rd = host
+    fall = law_define(law_dir, "UPRISE_THETA_FALL")
+    for theta in (fall + 1, -fall - 1, -2**31):
+        port.write(packet(step_records(20, (0, 0, theta, 0, 0, 0, 0, 0), cmd=1)))
+        seq, _flags, fault, tau = torque(rd)
+        assert (seq, fault, tau) == (20, FAULT["FALL"], 0)
+    port.write(packet(step_records(21, (0, 0, fall, 0, 0, 0, 0, 0), cmd=1)))  # exactly at the limit: no fall
+    assert torque(rd)[2] != FAULT["FALL"]
+
+
+def test_host_timeout(host, law_dir):
+    port, rd = host
+    ticks = law_define(law_dir, "UPRISE_TIMEOUT_TICKS")
+    hz = law_define(law_dir, "UPRISE_CONTROL_HZ")
+    port.write(packet(step_records(1, ZERO)))
+    torque(rd)
+    t0 = time.monotonic()
+    st = status_with(rd, FAULT["TIMEOUT"], timeout_s=2.0)
+    waited = time.monotonic() - t0
+    assert waited >= 0.8 * ticks / hz, f"TIMEOUT after {waited * 1e3:.1f} ms, configured {ticks / hz * 1e3:.1f} ms"
+    assert st[2] == 1  # last_seq
+    port.write(packet(step_records(2, ZERO)))
+    assert torque(rd)[2] == FAULT["NONE"]  # self-clearing
+
+
+def test_host_port_bad_args(host_exe):
+    res = subprocess.run([str(host_exe), "--bogus"], capture_output=True, text=True, timeout=5)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and "usage" in res.stderr
+    res = subprocess.run([str(host_exe), "--serial", "/nonexistent/tty"], capture_output=True, text=True, timeout=5)
+    assert res.returncode == 2 and "cannot open serial device" in res.stderr
+
+
+def test_dut_host_missing_binary(tmp_path):
+    from hil.dut_host import HostDut
+
+    with pytest.raises(UserError, match="not found"):
+        HostDut(tmp_path / "nope")
