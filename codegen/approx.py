@@ -198,6 +198,7 @@ def design_pow(name: str, gamma: float, gamma_text: str, q_in: int, raw_min: int
     mags = [sum(abs(c) * (1.0 / n) ** k for k, c in enumerate(cs)) for cs in fl]
     q_c = fit_q(max(mags + [float(np.max(np.abs(np.array(fl))))]) * 1.01, cap=30)
     coef = [[int(round(c * 2.0 ** q_c)) for c in cs] for cs in fl]
+    coef[0][0] = 1 << q_c       # (1 + 0)^gamma = 1 exactly: powers of two are exact
     p_min = raw_min.bit_length() - 1
     p_max = raw_max.bit_length() - 1
     tmant, tshift = [], []
@@ -292,6 +293,7 @@ def design_tanh(q_in: int, in_max: float, target: float = 2.0 ** -20, max_seg: i
                 mags = [sum(abs(c) * h ** k for k, c in enumerate(cs)) for cs in fl]
                 q_c = min(30, fit_q(max(mags + [float(np.max(np.abs(np.array(fl))))]) * 1.01, cap=30))
                 coef = [[int(round(c * 2.0 ** q_c)) for c in cs] for cs in fl]
+                coef[0][0] = 0          # tanh(0) = 0 exactly: the helper is then exactly odd
                 sat_raw = nseg << (q_in - w)
                 q_out = q_c          # the output shares the coefficients' format (|tanh| <= 1 fits)
                 spec = TanhSpec("tanh", q_in, q_out, w, degree, nseg, q_c, coef, sat_raw)

@@ -159,10 +159,13 @@ def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> di
                      "tau": "to nearest, ties away from zero"},
         "error_bound_tau": (d.err_bound if d.arith == "fixed" else None),
         "saturating_ops": list(d.saturating),
+        "probes": [{"index": i, "name": name, "kind": kind, "q_in": qi, "q_out": qo}
+                   for i, (name, _fn, kind, qi, qo) in enumerate(d.probes)],
         "approximations": {
             **{p.name: {"degree": p.degree, "domain": [p.lo, p.hi], "max_error": p.approx_err} for p in d.polys},
             **({p.name: {"gamma": p.gamma_text, "segments": 1 << p.seg_bits, "degree": p.degree,
-                         "max_abs_error": p.approx_err, "q_in": p.q_in, "q_out": p.q_out}
+                         "max_abs_error": p.approx_err, "q_in": p.q_in, "q_out": p.q_out,
+                         "raw_min": p.raw_min, "raw_max": p.raw_max, "gamma_value": p.gamma}
                 for p in d.pows} if d.arith == "fixed" else {}),
             **({"tanh": {"segments": d.tanh.nseg, "degree": d.tanh.degree, "max_error": d.tanh.approx_err}}
                if d.tanh is not None and d.arith == "fixed" else {}),

@@ -37,7 +37,9 @@ ORDER = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
 FLAG_SATURATED, FLAG_ENVELOPE, FLAG_REJECTED, FLAG_OVERFLOW = 1, 2, 4, 8
 INT32_MAX = (1 << 31) - 1
 
-CFLAGS = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Wconversion", "-Werror"]
+# -fno-wrapv: Python's own CFLAGS (which distutils passes first) contain -fwrapv, which makes
+# signed overflow defined and silently switches UBSan's overflow checks off.
+CFLAGS = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Wconversion", "-Werror", "-fno-wrapv"]
 SAN_FLAGS = ["-fsanitize=undefined,address", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer", "-g"]
 
 CDEF = """

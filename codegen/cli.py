@@ -1,0 +1,94 @@
+"""`codegen` command line: generate the law, build it for the host (cffi + firmware host port)
+or for an STM32 board.
+
+    codegen generate [--config FILE] [--out DIR] [--arith fixed|float32] [--rounding nearest|symmetric]
+    codegen build --target host|stm32 [--board NAME] [--config FILE] [--out DIR] [--arith ...]
+
+Every user error is one line on stderr and exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+from host.errors import UserError
+
+DEFAULT_OUT = Path("out/law")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="codegen", description="HSMC-TSS law code generator (uprise)")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--config", default=None, help="TOML configuration (default: host/config/paper.toml)")
+        p.add_argument("--out", default=None, help=f"output folder (default: {DEFAULT_OUT})")
+        p.add_argument("--arith", default="fixed", choices=("fixed", "float32"))
+        p.add_argument("--rounding", default="nearest", choices=("nearest", "symmetric"),
+                       help="internal rounding: nearest (fast) or symmetric (exactly odd, slower)")
+
+    g = sub.add_parser("generate", help="render uprise_law.[ch], uprise_fix.h, uprise_proto.h, uprise.dbc, manifest.json")
+    common(g)
+    b = sub.add_parser("build", help="generate, then compile for the host or an STM32 board")
+    common(b)
+    b.add_argument("--target", required=True, choices=("host", "stm32"))
+    b.add_argument("--board", default=None, help="STM32 board (see codegen/firmware.py), e.g. f405")
+    return ap
+
+
+def _generate(a) -> Path:
+    from codegen.generate import generate
+    from host.config import load_config
+
+    cfg = load_config(a.config)
+    out = Path(a.out) if a.out else DEFAULT_OUT
+    return generate(cfg, out, a.arith, rounding=a.rounding)
+
+
+def _firmware():
+    try:
+        from codegen import firmware
+    except ImportError:
+        return None
+    return firmware
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    try:
+        law_dir = _generate(a)
+        print(f"generated {law_dir}")
+        if a.cmd == "build":
+            if a.target == "host":
+                if shutil.which("gcc") is None:
+                    raise UserError("gcc not found: install Debian package gcc")
+                from host.claw import build
+
+                so = build(law_dir)
+                print(f"cffi module {so}")
+                fw = _firmware()
+                if fw is not None and hasattr(fw, "build_hostport"):
+                    exe = fw.build_hostport(law_dir, law_dir / "hostport")
+                    print(f"host port {exe}")
+                else:
+                    print("host port: codegen.firmware.build_hostport not available, skipped")
+            else:
+                if shutil.which("arm-none-eabi-gcc") is None:
+                    raise UserError("arm-none-eabi-gcc not found: install Debian packages gcc-arm-none-eabi "
+                                    "libnewlib-arm-none-eabi")
+                fw = _firmware()
+                if fw is None or not hasattr(fw, "build_stm32"):
+                    raise UserError("codegen.firmware.build_stm32 is not available in this checkout")
+                kw = {"board": a.board} if a.board else {}
+                rep = fw.build_stm32(law_dir, law_dir / "stm32", **kw)
+                print(f"firmware {getattr(rep, 'elf', rep)}")
+    except UserError as exc:
+        print(f"codegen: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
