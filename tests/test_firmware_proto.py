@@ -178,8 +178,6 @@ def test_matches_hil_framing_if_present():
 def law_dir_or_skip(tmp_factory):
     """A generated law folder: $UPRISE_LAW_DIR, else `codegen generate` into a temp folder."""
     import os
-    import subprocess
-    import sys
     from pathlib import Path
 
     env = os.environ.get("UPRISE_LAW_DIR")
@@ -187,13 +185,11 @@ def law_dir_or_skip(tmp_factory):
         return Path(env)
     out = tmp_factory.mktemp("law")
     try:
-        import codegen.generate as gen  # noqa: F401
+        from codegen.generate import generate
+        from host.config import load_config
     except ImportError:
-        pytest.skip("no generated law: codegen.generate not in the repo yet (or set UPRISE_LAW_DIR)")
-    res = subprocess.run([sys.executable, "-m", "codegen.generate", "--out", str(out)],
-                         capture_output=True, text=True)
-    if res.returncode != 0:
-        pytest.skip(f"codegen generate failed: {(res.stderr or res.stdout).strip()[-200:]}")
+        pytest.skip("no generated law: codegen.generate not in the repo (or set UPRISE_LAW_DIR)")
+    generate(load_config(), out)  # fixed-point law of the shipped configuration
     return out
 
 
