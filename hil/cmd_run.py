@@ -38,7 +38,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="bit-exact check against the cffi build of the law (auto: when --law is given and it builds)")
     p.add_argument("--tolerance", type=float, help="N*m, float reference check (default: manifest bound or 1e-3)")
     p.add_argument("--realtime", action="store_true", help="pace steps at the control rate; count missed deadlines")
-    p.add_argument("--deadline-ms", type=float, help="a reply later than this after the step start is late (default: one control period)")
+    p.add_argument("--deadline-ms", type=float, help="a reply later than this after the step start is late (default: one control period with --realtime, else the device timeout limits.timeout_ms; none for --dut reference|qemu in lockstep)")
     p.add_argument("--timeout-ms", type=float, default=250.0, help="no reply within this is a missing reply (default 250)")
     p.add_argument("--steps", type=int, help="run only the first N steps")
     p.add_argument("--json", metavar="FILE", help="write the report as JSON")
@@ -81,16 +81,23 @@ def open_dut(args, codec, controller):
             yield link
 
 
-def _deadline(args) -> float | None:
-    """Seconds, None = one control period. The in-process reference in lockstep has no
-    device timing to check (its only delays are this process's own pauses): no deadline."""
+def _deadline(args, cfg) -> float | None:
+    """Seconds after a step's start by which its reply must be in; None = one control period.
+
+    Real time: one control period. Lockstep: the device's own timeout (limits.timeout_ms):
+    a device slower than that could not run the loop at all. The in-process reference and
+    QEMU (an emulator keeps no time: its replies take 1-50 ms) have no deadline in lockstep,
+    only the reply timeout.
+    """
     if args.deadline_ms is not None:
         if args.deadline_ms <= 0:
             raise UserError(f"--deadline-ms must be positive, got {args.deadline_ms}")
         return args.deadline_ms / 1e3
-    if args.dut == "reference" and not args.realtime:
+    if args.realtime:
+        return None
+    if args.dut in ("reference", "qemu"):
         return float("inf")
-    return None
+    return cfg.limits.timeout_ms / 1e3
 
 
 def run_command(args) -> int:
@@ -117,7 +124,7 @@ def run_command(args) -> int:
 
         tol, tsrc = DEFAULT_TOLERANCE, "default (no error bound in a manifest)"
     opts = RunOptions(steps=args.steps, realtime=args.realtime, reply_timeout=args.timeout_ms / 1e3,
-                      deadline=_deadline(args),
+                      deadline=_deadline(args, scenario.config),
                       tolerance=tol, tolerance_source=tsrc, check_cffi=law.claw is not None,
                       cffi_reason=reason, progress=args.progress, keep_trace=bool(args.plot))
     if args.law is None and args.dut != "reference":

@@ -36,7 +36,7 @@ class HostDut:
         if self.proc is not None:
             raise UserError("host DUT already running")
         link = link or "pty"
-        if link == "pty":
+        if link in ("pty", "serial:pty"):
             args, want = ["--pty"], "PTY"
         elif link.startswith("serial:"):
             args, want = ["--serial", link.partition(":")[2]], "SERIAL"

@@ -85,9 +85,8 @@ def load_law(law_dir: str | None, want_cffi: str = "auto", cfg=None) -> tuple[La
     q = manifest.get("qformats")
     if not isinstance(q, dict):
         raise UserError(f"{mpath}: no 'qformats' dict")
-    bound = manifest.get("tau_error_bound")
-    if bound is None and isinstance(manifest.get("error_bound"), dict):
-        bound = manifest["error_bound"].get("tau")
+    # codegen's proven worst case of |tau_C - tau_float64| over the envelope (docs/fixed-point.md)
+    bound = manifest.get("error_bound_tau")
     law = Law(qformats={k: int(v) for k, v in q.items()},
               tolerance=float(bound) if bound is not None else None, source=str(mpath))
     reason = ""
@@ -122,6 +121,7 @@ class Stats:
     bit_checked: int = 0
     fault_steps: int = 0
     faults_seen: dict = field(default_factory=dict)
+    harness_stalls: int = 0           # device TIMEOUTs explained by a gap on our side
     max_abs_err: float = 0.0
     sum_abs_err: float = 0.0
     n_err: int = 0
@@ -156,6 +156,9 @@ class Runner:
         self._torque_id = self.codec.ids["TORQUE"]
         self._status_id = self.codec.ids["STATUS"]
         self._q_tau = 2.0 ** -law.qformats["tau"]
+        self._timeout_code = self.codec.schema.enums["fault"]["TIMEOUT"]
+        self._device_timeout = self.cfg.limits.timeout_ms / 1e3
+        self._gap = 0.0               # s between the last two COMMITs we sent
 
     # -- events -------------------------------------------------------------------
     def _event(self, step: int, kind: str, detail: str) -> None:
@@ -191,7 +194,13 @@ class Runner:
                 continue
             if isinstance(msg, Status):
                 self.stats.status_frames += 1
-                if msg.fault:
+                if msg.fault == self._timeout_code and self._gap >= 0.9 * self._device_timeout:
+                    # We ourselves left the device without a step for longer than its timeout
+                    # (a pause of this process): TIMEOUT is the right answer, not a device fault.
+                    self.stats.harness_stalls += 1
+                    self._event(step, "harness_stall", f"device reported TIMEOUT after a {self._gap * 1e3:.1f} ms "
+                                                       f"gap between our steps (timeout {self._device_timeout * 1e3:.0f} ms)")
+                elif msg.fault:
                     self._fault(step, msg.fault, "STATUS")
                 continue
             if msg.seq != seq:
@@ -240,6 +249,7 @@ class Runner:
         bar = _Progress(n, self.label, self.opt.progress)
         silent = 0
         t_start = time.perf_counter()
+        t_prev = None
         for k in range(n):
             obs = loop.observe()
             raw = codec.quantise_inputs(obs)
@@ -253,6 +263,8 @@ class Runner:
             else:
                 t0 = time.perf_counter()
                 deadline_at = t0 + self.deadline
+            self._gap = 0.0 if t_prev is None else t0 - t_prev
+            t_prev = t0
             link.send_frames(frames)
             reply, t_rx = self._wait_torque(k, seq, t0)
             st.steps += 1
@@ -349,6 +361,7 @@ class Runner:
             "status_frames": st.status_frames,
             "fault_steps": st.fault_steps,
             "faults_seen": st.faults_seen,
+            "harness_stalls": st.harness_stalls,
             "aborted": st.aborted or None,
             "wall_s": round(wall, 4),
             "steps_per_s": round(st.steps / wall, 1) if wall > 0 else None,

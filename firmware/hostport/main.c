@@ -1,7 +1,7 @@
 /* uprise-fw-host: the firmware application as a Linux process (docs/interfaces.md s.5).
  * The same app/ and common/ code as the STM32 image; only the transport and the tick
- * differ: SocketCAN or a tty/pty instead of bxCAN/USART, a timerfd instead of SysTick. */
-#define _DEFAULT_SOURCE /* cfmakeraw, timerfd; also brings _POSIX_C_SOURCE */
+ * differ: SocketCAN or a tty/pty instead of bxCAN/USART, CLOCK_MONOTONIC instead of SysTick. */
+#define _GNU_SOURCE /* cfmakeraw, ppoll; also brings _POSIX_C_SOURCE */
 #define _XOPEN_SOURCE 600 /* posix_openpt, grantpt, unlockpt, ptsname */
 
 #include <errno.h>
@@ -15,7 +15,6 @@
 #include <string.h>
 #include <sys/ioctl.h>
 #include <sys/socket.h>
-#include <sys/timerfd.h>
 #include <termios.h>
 #include <time.h>
 #include <unistd.h>
@@ -38,6 +37,13 @@ static int g_fd = -1;
 static serlink_t g_ser;
 static volatile sig_atomic_t g_stop = 0;
 static unsigned long g_tx_dropped = 0u;
+
+static int64_t now_ns(void)
+{
+    struct timespec ts;
+    (void)clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (int64_t)ts.tv_sec * 1000000000 + (int64_t)ts.tv_nsec;
+}
 
 static void die(const char *what, const char *detail)
 {
@@ -205,6 +211,25 @@ static void handle_rx(void)
     }
 }
 
+/* Every control tick that is due by now; after a long stall (the process was stopped) at
+ * most MAX_CATCHUP_TICKS of them, then the schedule restarts from now. */
+static void run_due_ticks(int64_t *next_tick, int64_t period_ns)
+{
+    int64_t now = now_ns();
+    uint32_t n = 0u;
+    while (now >= *next_tick && n < (uint32_t)MAX_CATCHUP_TICKS) {
+        app_on_tick();
+        *next_tick += period_ns;
+        n++;
+    }
+    if (now >= *next_tick) {
+        *next_tick = now + period_ns;
+    }
+    if (n != 0u) {
+        serlink_flush(&g_ser);
+    }
+}
+
 int main(int argc, char **argv)
 {
     setvbuf(stdout, NULL, _IOLBF, 0);
@@ -229,30 +254,32 @@ int main(int argc, char **argv)
     (void)sigaction(SIGINT, &sa, NULL);
     signal(SIGPIPE, SIG_IGN);
 
-    int tfd = timerfd_create(CLOCK_MONOTONIC, TFD_NONBLOCK);
-    if (tfd < 0) {
-        die("timerfd_create", strerror(errno));
-    }
-    struct itimerspec its;
-    memset(&its, 0, sizeof its);
-    its.it_interval.tv_nsec = (long)(1000000000u / UPRISE_CONTROL_HZ);
-    its.it_value = its.it_interval;
-    if (timerfd_settime(tfd, 0, &its, NULL) < 0) {
-        die("timerfd_settime", strerror(errno));
-    }
+    /* The tick comes from CLOCK_MONOTONIC, not from a timerfd: a virtualised kernel (UML
+     * in CI) may deliver timerfd expirations late and in bursts of 20+ while frames still
+     * flow, which would count as a TIMEOUT the device never had. Reading the clock before
+     * every frame applies exactly the ticks that are due, in order with the frames. */
+    const int64_t period_ns = 1000000000 / (int64_t)UPRISE_CONTROL_HZ;
+    int64_t next_tick = now_ns() + period_ns;
 
     app_init((uint8_t)UPRISE_FAULT_NONE);
     serlink_flush(&g_ser);
 
     while (!g_stop) {
-        struct pollfd p[2] = {{g_fd, POLLIN, 0}, {tfd, POLLIN, 0}};
-        int r = poll(p, 2, 1000);
+        run_due_ticks(&next_tick, period_ns);
+        int64_t wait_ns = next_tick - now_ns();
+        if (wait_ns < 0) {
+            wait_ns = 0;
+        }
+        struct timespec to = {(time_t)(wait_ns / 1000000000), (long)(wait_ns % 1000000000)};
+        struct pollfd p[1] = {{g_fd, POLLIN, 0}};
+        int r = ppoll(p, 1, &to, NULL);
         if (r < 0) {
             if (errno == EINTR) {
                 continue;
             }
             die("poll", strerror(errno));
         }
+        run_due_ticks(&next_tick, period_ns);
         if ((p[0].revents & POLLIN) != 0) {
             handle_rx();
         } else if ((p[0].revents & (POLLERR | POLLNVAL)) != 0) {
@@ -260,23 +287,10 @@ int main(int argc, char **argv)
         } else if ((p[0].revents & POLLHUP) != 0) {
             (void)poll(NULL, 0, 1); /* serial peer gone for now: do not spin */
         }
-        if ((p[1].revents & POLLIN) != 0) {
-            uint64_t exp = 0u;
-            if (read(tfd, &exp, sizeof exp) == (ssize_t)sizeof exp) {
-                if (exp > MAX_CATCHUP_TICKS) {
-                    exp = MAX_CATCHUP_TICKS;
-                }
-                for (uint64_t k = 0u; k < exp; k++) {
-                    app_on_tick();
-                }
-                serlink_flush(&g_ser);
-            }
-        }
     }
     if (g_tx_dropped != 0u) {
         fprintf(stderr, PROG ": %lu packets dropped (link not read)\n", g_tx_dropped);
     }
-    close(tfd);
     close(g_fd);
     return 0;
 }
