@@ -10,9 +10,11 @@ hil/cmd_run.py: builds the image from a law folder and yields ``serial:socket://
 from __future__ import annotations
 
 import contextlib
+import json
 import shutil
 import socket
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -153,6 +155,24 @@ class QemuDut:
         self.stop()
 
 
+# QEMU hands serial bytes to the guest one at a time (~50 us each, more under load), so a
+# 60-byte request reaches the firmware 3-50 ms after it was sent, with a jitter of the same
+# order. A firmware built with the robot's 20 ms TIMEOUT then really does time out now and
+# then in the emulator. Images built here for QEMU get this longer timeout instead.
+QEMU_TIMEOUT_MS = 250.0
+
+
+def _warn_short_timeout(law: Path) -> None:
+    try:
+        timeout = json.loads((Path(law) / "manifest.json").read_text()).get("timeout_ms")
+    except (OSError, ValueError):
+        return
+    if timeout is not None and timeout < QEMU_TIMEOUT_MS:
+        print(f"hil: warning: {law} was built with a {timeout:g} ms TIMEOUT; QEMU's serial link delays requests "
+              f"by up to tens of ms, so expect TIMEOUT faults (generate with limits.timeout_ms >= {QEMU_TIMEOUT_MS:g})",
+              file=sys.stderr)
+
+
 @contextlib.contextmanager
 def launch(link: str | None = None, law_dir=None, config=None, board: str = "f405"):
     """Build the STM32 image for ``law_dir`` and boot it in QEMU; yields a hil link spec."""
@@ -163,7 +183,10 @@ def launch(link: str | None = None, law_dir=None, config=None, board: str = "f40
         raise UserError(f"--dut qemu speaks only serial over TCP (no CAN model in QEMU); drop --link {link}")
     tmp = Path(tempfile.mkdtemp(prefix="uprise-dut-qemu-"))
     try:
+        if law_dir is None and config is not None and config.limits.timeout_ms < QEMU_TIMEOUT_MS:
+            config = config.replace(limits={"timeout_ms": QEMU_TIMEOUT_MS})
         law = _law_dir_or_generate(law_dir, config, tmp)
+        _warn_short_timeout(law)
         rep = build_stm32(law, tmp / "build", board=board)
         with QemuDut(rep.elf, board) as dut:
             dut.start()

@@ -50,6 +50,7 @@ class Law:
     tolerance: float | None = None
     claw: Any = None                  # host.claw object with .step(raw) -> (tau_raw, flags)
     source: str = "default"
+    timeout_ms: float | None = None   # the device's TIMEOUT as built (manifest); None = the scenario's
 
 
 def default_qformats(cfg) -> tuple[dict[str, int], str]:
@@ -88,7 +89,8 @@ def load_law(law_dir: str | None, want_cffi: str = "auto", cfg=None) -> tuple[La
     # codegen's proven worst case of |tau_C - tau_float64| over the envelope (docs/fixed-point.md)
     bound = manifest.get("error_bound_tau")
     law = Law(qformats={k: int(v) for k, v in q.items()},
-              tolerance=float(bound) if bound is not None else None, source=str(mpath))
+              tolerance=float(bound) if bound is not None else None, source=str(mpath),
+              timeout_ms=manifest.get("timeout_ms"))
     reason = ""
     if want_cffi == "off":
         reason = "disabled by --cffi off"
@@ -157,7 +159,7 @@ class Runner:
         self._status_id = self.codec.ids["STATUS"]
         self._q_tau = 2.0 ** -law.qformats["tau"]
         self._timeout_code = self.codec.schema.enums["fault"]["TIMEOUT"]
-        self._device_timeout = self.cfg.limits.timeout_ms / 1e3
+        self._device_timeout = (law.timeout_ms if law.timeout_ms is not None else self.cfg.limits.timeout_ms) / 1e3
         self._gap = 0.0               # s between the last two COMMITs we sent
 
     # -- events -------------------------------------------------------------------
@@ -263,9 +265,10 @@ class Runner:
             else:
                 t0 = time.perf_counter()
                 deadline_at = t0 + self.deadline
-            self._gap = 0.0 if t_prev is None else t0 - t_prev
-            t_prev = t0
             link.send_frames(frames)
+            t_sent = time.perf_counter()
+            self._gap = 0.0 if t_prev is None else t_sent - t_prev
+            t_prev = t_sent
             reply, t_rx = self._wait_torque(k, seq, t0)
             st.steps += 1
             if reply is None:

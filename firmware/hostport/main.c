@@ -101,7 +101,9 @@ static int open_can(const char *ifname)
     struct ifreq ifr;
     int fd = socket(PF_CAN, SOCK_RAW, CAN_RAW);
     if (fd < 0) {
-        die("cannot open a SocketCAN socket (kernel without CAN?)", strerror(errno));
+        fprintf(stderr, PROG ": error: cannot open CAN interface %s: no SocketCAN in this kernel (%s)\n",
+                ifname, strerror(errno));
+        exit(2);
     }
     if (strlen(ifname) >= sizeof ifr.ifr_name) {
         die("CAN interface name too long", ifname);

@@ -1,0 +1,149 @@
+"""End to end: the paper scenarios closed-loop against the real firmware (host port over a
+pty and over vcan0, the STM32 image in QEMU over serial). Every torque must be bit-identical
+to the cffi build of the same C and within the manifest's error bound of the float
+reference, and the closed-loop trajectory within 1 mm / 1 mrad of the float reference run.
+"""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from codegen.generate import generate
+from hil import dut_host, dut_qemu
+from hil.links import parse_link
+from hil.runner import RunOptions, Runner, load_law
+from host.config import load_config
+from host.scenario import load_scenario
+from host.sim import simulate
+
+
+@pytest.fixture(scope="module")
+def law_dir(tmp_path_factory):
+    return generate(load_config(), tmp_path_factory.mktemp("law"))
+
+
+def _has_vcan0() -> bool:
+    try:
+        with parse_link("socketcan:vcan0"):
+            return True
+    except Exception:  # noqa: BLE001 -- any failure means: not here
+        return False
+
+
+def run_closed_loop(scenario_name, launcher, link, law_dir, steps=None, wrap=None, **opts):
+    """The runner against a launched device; returns (report, closed-loop trace)."""
+    sc = load_scenario(scenario_name)
+    law, _ = load_law(str(law_dir), "on", sc.config)
+    options = RunOptions(steps=steps, reply_timeout=1.0, tolerance=law.tolerance, check_cffi=True,
+                         progress=False, deadline=opts.pop("deadline", float("inf")), **opts)
+    with launcher(link=link, law_dir=law_dir, config=sc.config) as spec:
+        with parse_link(spec) as lk:
+            runner = Runner(sc, wrap(lk) if wrap else lk, law, options, label=scenario_name)
+            rep = runner.run()
+    return rep, runner.loop.trace()
+
+
+def assert_all_checks(rep, n_steps):
+    assert rep["pass"], rep["failures"]
+    assert rep["replies"] == n_steps and rep["no_reply"] == 0 and rep["stale_seq"] == 0
+    assert rep["cffi_check"]["checked"] == n_steps and rep["cffi_check"]["bit_mismatches"] == 0
+    ref = rep["reference_check"]
+    assert ref["violations"] == 0 and ref["max_abs_err"] <= ref["tolerance"] < 1e-3
+    assert rep["faults_seen"] == {}
+
+
+def assert_tracks_reference(scenario_name, trace, n=None):
+    ref = simulate(load_scenario(scenario_name))
+    n = n or trace["x"].size
+    assert np.max(np.abs(trace["x"][:n] - ref["x"][:n])) < 1e-3
+    assert np.max(np.abs(trace["theta"][:n] - ref["theta"][:n])) < 1e-3
+
+
+@pytest.mark.parametrize("scenario", ["paper-stabilize", "paper-terrain"])
+def test_host_firmware_over_pty(scenario, law_dir):
+    rep, tr = run_closed_loop(scenario, dut_host.launch, "pty", law_dir)
+    assert_all_checks(rep, load_scenario(scenario).n_steps)
+    assert_tracks_reference(scenario, tr)
+    print(f"\n{scenario} over pty: {rep['steps_per_s']:.0f} steps/s, p50 {rep['latency_ms']['p50']} ms, "
+          f"max |dtau| {rep['reference_check']['max_abs_err']:.3g} N*m")
+
+
+@pytest.mark.vcan
+@pytest.mark.parametrize("scenario", ["paper-stabilize", "paper-terrain"])
+def test_host_firmware_over_vcan0(scenario, law_dir):
+    if not _has_vcan0():
+        pytest.skip("no vcan0 here: run inside `python3 -m hil.vcan -- pytest -m vcan` (./run test does)")
+    rep, tr = run_closed_loop(scenario, dut_host.launch, "socketcan:vcan0", law_dir)
+    assert_all_checks(rep, load_scenario(scenario).n_steps)
+    assert_tracks_reference(scenario, tr)
+    print(f"\n{scenario} over vcan0: {rep['steps_per_s']:.0f} steps/s, p50 {rep['latency_ms']['p50']} ms")
+
+
+@pytest.mark.qemu
+@pytest.mark.arm
+def test_stm32_image_in_qemu_over_serial(tmp_path):
+    if shutil.which("qemu-system-arm") is None or shutil.which("arm-none-eabi-gcc") is None:
+        pytest.skip("needs qemu-system-arm and arm-none-eabi-gcc (./run setup installs them)")
+    # the image for the emulator gets a longer TIMEOUT (see hil/dut_qemu.py), the law is the same
+    cfg = load_config().replace(limits={"timeout_ms": dut_qemu.QEMU_TIMEOUT_MS})
+    qemu_law = generate(cfg, tmp_path / "law-qemu")
+    rep, tr = run_closed_loop("paper-stabilize", dut_qemu.launch, None, qemu_law)
+    assert_all_checks(rep, 10_000)
+    assert_tracks_reference("paper-stabilize", tr)
+    print(f"\npaper-stabilize in QEMU netduinoplus2: {rep['steps_per_s']:.0f} steps/s, "
+          f"p50 {rep['latency_ms']['p50']} ms, p99 {rep['latency_ms']['p99']} ms")
+
+
+class StallingLink:
+    """Our side pauses (40 ms before the frames of one step): the device must say TIMEOUT,
+    and the runner must recognise it as its own stall, not as a device fault."""
+
+    def __init__(self, link, at_send: int, pause: float):
+        self.link, self.at, self.pause, self.sends = link, at_send, pause, 0
+
+    def send_frames(self, frames):
+        self.sends += 1
+        if self.sends == self.at:
+            time.sleep(self.pause)
+        return self.link.send_frames(frames)
+
+    def __getattr__(self, name):
+        return getattr(self.link, name)
+
+
+def test_own_stall_gives_device_timeout_that_is_not_a_failure(law_dir):
+    rep, _ = run_closed_loop("paper-stabilize", dut_host.launch, "pty", law_dir, steps=300,
+                             wrap=lambda lk: StallingLink(lk, 150, 0.06))
+    assert rep["pass"], rep["failures"]
+    assert rep["harness_stalls"] == 1 and rep["faults_seen"] == {}
+    kinds = [e["kind"] for e in rep["events"]]
+    assert kinds == ["harness_stall"]
+
+
+def test_missing_law_folder_is_a_one_line_error():
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "paper-stabilize", "--dut", "host",
+                        "--law", "/nonexistent/law"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.count("hil: error:") == 1 and "/nonexistent/law" in r.stderr
+
+
+def test_replies_later_than_the_deadline_fail_the_run(law_dir):
+    rep, _ = run_closed_loop("paper-stabilize", dut_host.launch, "pty", law_dir, steps=50, deadline=1e-6)
+    assert not rep["pass"] and rep["late_replies"] == 50 and "50 late reply(ies)" in rep["failures"]
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--dut", "board", "--link", "serial:/dev/ttyNOPE0"], "/dev/ttyNOPE0"),
+    (["--dut", "host", "--link", "socketcan:nope0"], "nope0"),
+    (["--dut", "board", "--link", "socketcan:nope0"], "nope0"),
+])
+def test_missing_link_or_device_is_a_one_line_error(argv, message, law_dir):
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "paper-stabilize", "--steps", "5",
+                        "--law", str(law_dir), *argv], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hil: error:") and message in lines[0], r.stderr
