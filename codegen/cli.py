@@ -47,45 +47,45 @@ def _generate(a) -> Path:
     return generate(cfg, out, a.arith, rounding=a.rounding)
 
 
-def _firmware():
-    try:
-        from codegen import firmware
-    except ImportError:
-        return None
-    return firmware
+def _check_tools(a) -> None:
+    """Before anything is written: the compilers the target needs, a board that exists."""
+    from codegen import firmware
+
+    if a.cmd != "build":
+        return
+    if a.target == "host":
+        if a.board:
+            raise UserError(f"--board {a.board}: only with --target stm32")
+        if shutil.which("gcc") is None:
+            raise UserError("gcc not found: install Debian package gcc")
+    else:
+        if a.board and a.board not in firmware.BOARDS:
+            raise UserError(f"unknown board {a.board!r}: choose one of {', '.join(firmware.BOARDS)}")
+        if shutil.which("arm-none-eabi-gcc") is None:
+            raise firmware.ToolchainMissing(
+                "arm-none-eabi-gcc not found: install Debian packages gcc-arm-none-eabi libnewlib-arm-none-eabi")
 
 
 def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv)
     try:
+        _check_tools(a)
         law_dir = _generate(a)
         print(f"generated {law_dir}")
-        if a.cmd == "build":
-            if a.target == "host":
-                if shutil.which("gcc") is None:
-                    raise UserError("gcc not found: install Debian package gcc")
-                from host.claw import build
+        if a.cmd == "build" and a.target == "host":
+            from codegen.firmware import build_hostport
+            from host.claw import build
 
-                so = build(law_dir)
-                print(f"cffi module {so}")
-                fw = _firmware()
-                if fw is not None and hasattr(fw, "build_hostport"):
-                    exe = fw.build_hostport(law_dir, law_dir / "hostport")
-                    print(f"host port {exe}")
-                else:
-                    print("host port: codegen.firmware.build_hostport not available, skipped")
-            else:
-                if shutil.which("arm-none-eabi-gcc") is None:
-                    raise UserError("arm-none-eabi-gcc not found: install Debian packages gcc-arm-none-eabi "
-                                    "libnewlib-arm-none-eabi")
-                fw = _firmware()
-                if fw is None or not hasattr(fw, "build_stm32"):
-                    raise UserError("codegen.firmware.build_stm32 is not available in this checkout")
-                kw = {"board": a.board} if a.board else {}
-                rep = fw.build_stm32(law_dir, law_dir / "stm32", **kw)
-                print(f"firmware {getattr(rep, 'elf', rep)}")
+            print(f"cffi module {build(law_dir)}")
+            print(f"host port {build_hostport(law_dir, law_dir / 'hostport')}")
+        elif a.cmd == "build":
+            from codegen.firmware import build_stm32
+
+            rep = build_stm32(law_dir, law_dir / "stm32", board=a.board or "f405")
+            print(rep.summary())
+            print(f"  images: {rep.elf} {rep.bin} {rep.hex}; map {rep.map}; report {rep.report}")
     except UserError as exc:
-        print(f"codegen: {exc}", file=sys.stderr)
+        print(f"codegen: error: {exc}", file=sys.stderr)
         return 2
     return 0
 

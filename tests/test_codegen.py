@@ -89,6 +89,21 @@ def test_cli_errors(tmp_path, capsys):
     assert cli_main(["generate", "--config", str(tmp_path / "none.toml")]) == 2
     assert cli_main(["generate", "--out", str(tmp_path / "ok")]) == 0
     assert (tmp_path / "ok" / "uprise_law.c").exists()
+    capsys.readouterr()
+    # a bad build request is refused before anything is written
+    assert cli_main(["build", "--target", "stm32", "--board", "f999", "--out", str(tmp_path / "b1")]) == 2
+    assert capsys.readouterr().err == "codegen: error: unknown board 'f999': choose one of f405, f103, f100\n"
+    assert not (tmp_path / "b1").exists()
+    assert cli_main(["build", "--target", "host", "--board", "f405", "--out", str(tmp_path / "b2")]) == 2
+    assert "only with --target stm32" in capsys.readouterr().err and not (tmp_path / "b2").exists()
+
+
+def test_cli_missing_arm_toolchain_names_the_packages(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("PATH", "/nonexistent")
+    assert cli_main(["build", "--target", "stm32", "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "gcc-arm-none-eabi libnewlib-arm-none-eabi" in err
+    assert not (tmp_path / "b").exists()
 
 
 @pytest.mark.skipif(GCC is None, reason="gcc not installed")
