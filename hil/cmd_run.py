@@ -39,6 +39,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tolerance", type=float, help="N*m, float reference check (default: manifest bound or 1e-3)")
     p.add_argument("--realtime", action="store_true", help="pace steps at the control rate; count missed deadlines")
     p.add_argument("--deadline-ms", type=float, help="a reply later than this after the step start is late (default: one control period with --realtime, else the device timeout limits.timeout_ms; none for --dut reference|qemu in lockstep)")
+    p.add_argument("--max-missed", type=int, default=None,
+                   help="with --realtime: fail when more control periods than this are missed (default: report only)")
     p.add_argument("--timeout-ms", type=float, default=250.0, help="no reply within this is a missing reply (default 250)")
     p.add_argument("--steps", type=int, help="run only the first N steps")
     p.add_argument("--json", metavar="FILE", help="write the report as JSON")
@@ -123,7 +125,7 @@ def run_command(args) -> int:
         from hil.runner import DEFAULT_TOLERANCE
 
         tol, tsrc = DEFAULT_TOLERANCE, "default (no error bound in a manifest)"
-    opts = RunOptions(steps=args.steps, realtime=args.realtime, reply_timeout=args.timeout_ms / 1e3,
+    opts = RunOptions(steps=args.steps, realtime=args.realtime, reply_timeout=args.timeout_ms / 1e3, max_missed=args.max_missed,
                       deadline=_deadline(args, scenario.config),
                       tolerance=tol, tolerance_source=tsrc, check_cffi=law.claw is not None,
                       cffi_reason=reason, progress=args.progress, keep_trace=bool(args.plot))

@@ -1,7 +1,8 @@
 """The HIL runner: the simulated plant in closed loop with a device under test over a Link.
 
 Each control period: observe the plant, quantise with the law's Q formats, send the four
-request frames and COMMIT(seq), wait for TORQUE(seq), apply the torque. Every reply is
+request frames and COMMIT(seq) (on a CAN FD link: the one STATE_FD frame), wait for
+TORQUE(seq), apply the torque. Every reply is
 checked (a) against the float reference fed the same dequantised inputs (tolerance = the
 fixed-point error bound) and (b) bit for bit against the cffi build of the same C law. Wrong,
 stale, late and missing replies, bad frames and device faults are all counted and reported;
@@ -41,6 +42,7 @@ class RunOptions:
     cffi_reason: str = ""             # why the bit-exact check is off, when it is
     progress: bool | None = None      # None: when stderr is a terminal
     keep_trace: bool = False
+    max_missed: int | None = None     # real time: more missed periods than this fail the run (None: report only)
 
 
 @dataclass
@@ -161,6 +163,7 @@ class Runner:
         self._timeout_code = self.codec.schema.enums["fault"]["TIMEOUT"]
         self._device_timeout = (law.timeout_ms if law.timeout_ms is not None else self.cfg.limits.timeout_ms) / 1e3
         self._gap = 0.0               # s between the last two COMMITs we sent
+        self.fd = bool(getattr(link, "fd", False))  # CAN FD link: one STATE_FD frame per step
 
     # -- events -------------------------------------------------------------------
     def _event(self, step: int, kind: str, detail: str) -> None:
@@ -256,7 +259,8 @@ class Runner:
             obs = loop.observe()
             raw = codec.quantise_inputs(obs)
             seq = (k + 1) & 0xFFFF
-            frames = codec.request_frames(raw, seq, cmd=1 if k == 0 else 0)  # first step clears old faults
+            frames = codec.request_frames(raw, seq, cmd=1 if k == 0 else 0,  # first step clears old faults
+                                          fd=self.fd)
             if self.opt.realtime:
                 sched = t_start + k * self.dt
                 _sleep_until(sched)
@@ -288,11 +292,14 @@ class Runner:
                 st.replies += 1
                 lat = t_rx - t0
                 st.latencies.append(lat)
-                if t_rx > deadline_at:
-                    if self.opt.realtime:
-                        st.missed_deadlines += 1
+                # late: the device took longer than the deadline (its fault);
+                # missed: the loop as a whole overran the period it was scheduled in, which
+                # also counts our own late wake-ups on a busy machine (reported, see max_missed)
+                if lat > self.deadline:
                     st.late += 1
                     self._event(k, "late", f"reply after {lat * 1e3:.2f} ms, deadline {self.deadline * 1e3:.2f} ms")
+                if self.opt.realtime and t_rx > deadline_at:
+                    st.missed_deadlines += 1
                 tau_ref, tau_dev = self._check(k, raw, reply)
                 loop.advance(tau_dev)
             if self.opt.keep_trace:
@@ -312,7 +319,9 @@ class Runner:
                             (st.no_reply, "step(s) without a reply"),
                             (st.stale_seq, "stale/unexpected sequence number(s)"),
                             (st.late, "late reply(ies)"),
-                            (st.missed_deadlines if self.opt.realtime else 0, "missed deadline(s)"),
+                            (st.missed_deadlines if self.opt.realtime and self.opt.max_missed is not None
+                             and st.missed_deadlines > self.opt.max_missed else 0,
+                             f"missed deadline(s) (more than --max-missed {self.opt.max_missed})"),
                             (st.bad_frames, "malformed frame(s)"),
                             (st.fault_steps, "step(s) with a device fault")]:
             if count:
@@ -341,6 +350,7 @@ class Runner:
             "failures": fails,
             "scenario": self.scenario.name,
             "link": self.link.spec,
+            "can_fd": self.fd,
             "mode": "realtime" if self.opt.realtime else "lockstep",
             "control_hz": self.cfg.rate.control_hz,
             "steps": st.steps,

@@ -180,7 +180,15 @@ def test_reference_dut_realtime_pacing(tmp_path):
     assert rep["mode"] == "realtime" and rep["steps"] == 200
     assert wall >= 0.19   # 200 steps at 1 kHz cannot finish faster than 0.2 s
     assert rep["steps_per_s"] <= 1000 * 1.05
-    assert rc == (0 if rep["missed_deadlines"] == 0 else 1)
+    # missed periods (ours or the device's) are reported; only --max-missed makes them fail
+    assert rc == 0 and rep["missed_deadlines"] >= 0
+
+
+def test_missed_periods_fail_only_beyond_max_missed(tmp_path):
+    rc, rep = run_cli(tmp_path, "late", "--realtime", "--max-missed", "0", steps=30)
+    assert rc == 1 and rep["missed_deadlines"] >= 1
+    assert any(f.startswith(f"{rep['missed_deadlines']} missed deadline(s)") for f in rep["failures"])
+    assert any("late reply" in f for f in rep["failures"])
 
 
 def test_reference_dut_plot(tmp_path):
