@@ -34,6 +34,9 @@ CTYPES = {
     "int32_t": (4, True, "i"),
 }
 
+#: The data lengths a CAN FD frame can have (DLC 0-15).
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
 
 @dataclass(frozen=True)
 class Signal:
@@ -75,6 +78,8 @@ class Message:
     comment: str
     signals: tuple[Signal, ...]
     reserved: tuple[tuple[int, int], ...] = ()
+    length: int = 8                   # bytes on the wire (8 classic; an FD length when fd)
+    fd: bool = False                  # CAN FD frame only (no classic encoding exists)
 
     @property
     def lname(self) -> str:
@@ -137,7 +142,15 @@ def load_schema(path: str | Path | None = None) -> Schema:
         if sender not in nodes:
             raise UserError(f"{where}: sender {sender!r} is not one of {nodes}")
         seen_ids.add(mid)
-        used = [None] * frame_len
+        fd = m.get("fd", False)
+        if not isinstance(fd, bool):
+            raise UserError(f"{where}: fd must be true or false, got {fd!r}")
+        mlen = m.get("len", frame_len)
+        if isinstance(mlen, bool) or not isinstance(mlen, int) or mlen not in FD_LENGTHS:
+            raise UserError(f"{where}: len {mlen!r} is not a CAN (FD) data length {FD_LENGTHS}")
+        if mlen > 8 and not fd:
+            raise UserError(f"{where}: len {mlen} > 8 needs fd = true (classic CAN carries 0-8 bytes)")
+        used = [None] * mlen
         sigs = []
         for s in m.get("signals", []):
             unknown = set(s) - {"name", "offset", "ctype", "q", "unit", "comment", "enum"}
@@ -151,8 +164,8 @@ def load_schema(path: str | Path | None = None) -> Schema:
             if sig.enum is not None and sig.enum not in enums:
                 raise UserError(f"{where}.{sig.name}: unknown enum {sig.enum!r}")
             for b in range(sig.offset, sig.offset + sig.size):
-                if not 0 <= b < frame_len:
-                    raise UserError(f"{where}.{sig.name}: byte {b} outside the {frame_len}-byte frame")
+                if not 0 <= b < mlen:
+                    raise UserError(f"{where}.{sig.name}: byte {b} outside the {mlen}-byte frame")
                 if used[b] is not None:
                     raise UserError(f"{where}.{sig.name}: byte {b} already used by {used[b]}")
                 used[b] = sig.name
@@ -160,7 +173,7 @@ def load_schema(path: str | Path | None = None) -> Schema:
         reserved = tuple((int(a), int(b)) for a, b in m.get("reserved", []))
         for a, b in reserved:
             for byte in range(a, b):
-                if not 0 <= byte < frame_len or used[byte] is not None:
+                if not 0 <= byte < mlen or used[byte] is not None:
                     raise UserError(f"{where}: reserved byte {byte} overlaps or is outside the frame")
                 used[byte] = "reserved"
         if None in used:
@@ -168,7 +181,8 @@ def load_schema(path: str | Path | None = None) -> Schema:
         messages.append(Message(
             id=mid, name=name, sender=sender,
             receivers=tuple(n for n in nodes if n != sender),
-            comment=str(m.get("comment", "")), signals=tuple(sigs), reserved=reserved))
+            comment=str(m.get("comment", "")), signals=tuple(sigs), reserved=reserved,
+            length=mlen, fd=fd))
     return Schema(version=int(doc.get("schema_version", 1)), frame_len=frame_len, nodes=nodes,
                   enums=enums, messages=tuple(messages),
                   text_hash=hashlib.sha256(raw_text).hexdigest())
@@ -234,7 +248,8 @@ def render_c_header_text(schema: Schema, qformats: Mapping[str, int]) -> str:
         } for s in m.signals]
         reserved = [b for a, e in m.reserved for b in range(a, e)]
         msgs.append({"id": m.id, "name": m.name, "lname": m.lname, "sender": m.sender,
-                     "comment": m.comment, "signals": sigs, "reserved": reserved})
+                     "comment": m.comment, "signals": sigs, "reserved": reserved,
+                     "reserved_ranges": list(m.reserved), "length": m.length, "fd": m.fd})
     return _template_env().get_template("uprise_proto.h.j2").render(
         schema=schema, messages=msgs, enums=schema.enums, qformats=q,
         q_keys=[k for k in Q_KEYS if k in q], hash=schema_hash(schema, q))
@@ -271,12 +286,23 @@ def build_database(schema: Schema, qformats: Mapping[str, int]):
                 minimum=s.raw_min * scale, maximum=s.raw_max * scale,
                 unit=s.unit or None, comment=comment, receivers=list(m.receivers)))
         messages.append(CMessage(
-            frame_id=m.id, name=m.name, length=schema.frame_len, signals=sigs,
+            frame_id=m.id, name=m.name, length=m.length, signals=sigs, is_fd=m.fd,
             comment=m.comment, senders=[m.sender]))
     nodes = [Node(n, comment={"HARNESS": "HIL harness (plant simulation)",
                               "DUT": "device under test running the HSMC-TSS law"}.get(n))
              for n in schema.nodes]
-    return Database(messages=messages, nodes=nodes, version=f"uprise-{schema_hash(schema, q)}")
+    dbc = None
+    if any(m.fd for m in schema.messages):
+        # VFrameFormat = StandardCAN_FD on the FD messages (the attribute CANdb++ and cantools
+        # read to tell an FD frame); without the definition the writer drops is_fd.
+        from collections import OrderedDict
+
+        from cantools.database.can.formats.dbc import DbcSpecifics
+        from cantools.database.can.formats.dbc.dbc_loader import ATTRIBUTE_DEFINITION_VFRAMEFORMAT
+
+        dbc = DbcSpecifics(attribute_definitions=OrderedDict(VFrameFormat=ATTRIBUTE_DEFINITION_VFRAMEFORMAT))
+    return Database(messages=messages, nodes=nodes, version=f"uprise-{schema_hash(schema, q)}",
+                    dbc_specifics=dbc)
 
 
 def render_dbc_text(schema: Schema, qformats: Mapping[str, int]) -> str:

@@ -1,7 +1,8 @@
 """Python codec of the uprise messages, driven by the same schema as uprise_proto.h and the DBC.
 
 Physical floats -> raw ints with the law's Q formats (round half away from zero, like C
-``lround``, then saturation to the int32 container), and raw ints <-> 8-byte frames. The
+``lround``, then saturation to the int32 container), and raw ints <-> frames (8 bytes
+classic; STATE_FD is one 48-byte CAN FD frame). The
 harness feeds the dequantised values to the float reference so both see the same inputs.
 """
 from __future__ import annotations
@@ -18,6 +19,8 @@ from host.errors import UserError
 LAW_INPUTS = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
 #: The four request parts, then COMMIT: the order the harness sends one step.
 REQUEST_MESSAGES = ("STATE_X", "STATE_TH", "REF_X", "REF_A", "COMMIT")
+#: The CAN FD request: one frame carrying the whole step (the four parts + COMMIT).
+REQUEST_MESSAGE_FD = "STATE_FD"
 
 INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
 
@@ -94,7 +97,7 @@ class Codec:
         """Raw signal values -> frame bytes (reserved bytes 0); every signal must be given."""
         m = self.message(name_or_id)
         vals = dict(values or {}, **kw)
-        buf = bytearray(self.schema.frame_len)
+        buf = bytearray(m.length)
         for sig, st in self._structs[m.id]:
             if sig.name not in vals:
                 raise UserError(f"{m.name}: missing signal {sig.name}")
@@ -109,8 +112,8 @@ class Codec:
     def unpack(self, name_or_id: str | int, data: bytes) -> dict[str, int]:
         """Frame bytes -> raw signal values; wrong length is a UserError (malformed frame)."""
         m = self.message(name_or_id)
-        if len(data) != self.schema.frame_len:
-            raise UserError(f"{m.name}: frame of {len(data)} bytes, expected {self.schema.frame_len}")
+        if len(data) != m.length:
+            raise UserError(f"{m.name}: frame of {len(data)} bytes, expected {m.length}")
         return {sig.name: st.unpack_from(data, sig.offset)[0] for sig, st in self._structs[m.id]}
 
     def physical(self, name_or_id: str | int, raw: Mapping[str, int]) -> dict[str, float | int]:
@@ -119,10 +122,15 @@ class Codec:
         return {s.name: (self.dequantise(s.q, raw[s.name]) if s.q else raw[s.name]) for s in m.signals}
 
     # -- one step -----------------------------------------------------------------
-    def request_frames(self, raw_inputs: Mapping[str, int], seq: int, cmd: int = 0) -> list[tuple[int, bytes]]:
-        """The five frames of a step: four parts in table order, then COMMIT(seq, cmd)."""
+    def request_frames(self, raw_inputs: Mapping[str, int], seq: int, cmd: int = 0,
+                       fd: bool = False) -> list[tuple[int, bytes]]:
+        """The frames of a step: classic = four parts in table order, then COMMIT(seq, cmd);
+        ``fd=True`` = the one 48-byte STATE_FD frame carrying all of it."""
         ids = self.ids
         r = raw_inputs
+        if fd:
+            vals = {k: r[k] for k in LAW_INPUTS}
+            return [(ids[REQUEST_MESSAGE_FD], self.pack(REQUEST_MESSAGE_FD, vals, seq=seq & 0xFFFF, cmd=cmd))]
         return [
             (ids["STATE_X"], self.pack("STATE_X", x=r["x"], xdot=r["xdot"])),
             (ids["STATE_TH"], self.pack("STATE_TH", theta=r["theta"], thetadot=r["thetadot"])),
@@ -137,10 +145,9 @@ class Codec:
         seq = cmd = None
         for can_id, data in frames:
             vals = self.unpack(can_id, data)
-            if can_id == self.ids["COMMIT"]:
-                seq, cmd = vals["seq"], vals["cmd"]
-            else:
-                raw.update(vals)
+            if can_id in (self.ids["COMMIT"], self.ids[REQUEST_MESSAGE_FD]):
+                seq, cmd = vals.pop("seq"), vals.pop("cmd")
+            raw.update(vals)
         missing = [k for k in LAW_INPUTS if k not in raw]
         if missing or seq is None:
             raise UserError(f"incomplete request: missing {missing or ['COMMIT']}")

@@ -43,7 +43,8 @@ def vectors(schema, n=12, seed=7):
 def test_schema_matches_interfaces_table(schema):
     ids = {m.name: m.id for m in schema.messages}
     assert ids == {"STATE_X": 0x120, "STATE_TH": 0x121, "REF_X": 0x122, "REF_A": 0x123,
-                   "COMMIT": 0x124, "TORQUE": 0x130, "STATUS": 0x131}
+                   "COMMIT": 0x124, "STATE_FD": 0x128, "TORQUE": 0x130, "STATUS": 0x131}
+    assert {m.name for m in schema.messages if m.fd or m.length != 8} == {"STATE_FD"}
     qsig = {s.name for m in schema.messages for s in m.signals if s.q}
     assert qsig == set(proto.Q_KEYS)
     t = schema.by_name("TORQUE")
@@ -101,9 +102,9 @@ def test_bad_schema_is_rejected(tmp_path):
 
 def _c_program(schema, vecs):
     lines = ['#include <stdio.h>', '#include <string.h>', '#include "uprise_proto.h"',
-             'static void dump(const char *n, const uint8_t d[8]) {',
-             '  printf("%s", n); for (unsigned i = 0; i < 8u; i++) printf(" %02x", d[i]); printf("\\n"); }',
-             'int main(void) {', '  int bad = 0;', '  uint8_t d[8], e[8];']
+             'static void dump(const char *n, const uint8_t *d, unsigned len) {',
+             '  printf("%s", n); for (unsigned i = 0; i < len; i++) printf(" %02x", d[i]); printf("\\n"); }',
+             'int main(void) {', '  int bad = 0;', '  uint8_t d[64], e[64];']
     for i, (m, vals) in enumerate(vecs):
         args = []
         for s in m.signals:
@@ -118,15 +119,21 @@ def _c_program(schema, vecs):
         ins = ", ".join(f"v{i}_{s.name}" for s in m.signals)
         checks = " || ".join(f"v{i}_{s.name} != {a}" for s, a in zip(m.signals, args))
         lines += [
-            "  {", f"    {decl}", "    memset(d, 0xAA, 8);",
+            "  {", f"    {decl}", "    memset(d, 0xAA, sizeof d);", "    memset(e, 0x55, sizeof e);",
             f"    uprise_pack_{m.lname}(d, {', '.join(args)});",
-            f'    dump("{m.name}", d);',
+            f'    dump("{m.name}", d, UPRISE_LEN_{m.name});',
             f"    uprise_unpack_{m.lname}(d, {outs});",
             f"    if ({checks}) {{ printf(\"unpack mismatch {i}\\n\"); bad = 1; }}",
             f"    uprise_pack_{m.lname}(e, {ins});",
-            f"    if (memcmp(d, e, 8) != 0) {{ printf(\"repack mismatch {i}\\n\"); bad = 1; }}",
-            f"    if (!uprise_id_known(UPRISE_ID_{m.name})) bad = 1;",
-            "  }"]
+            f"    if (memcmp(d, e, UPRISE_LEN_{m.name}) != 0) {{ printf(\"repack mismatch {i}\\n\"); bad = 1; }}",
+            f"    if (d[UPRISE_LEN_{m.name}] != 0xAA) {{ printf(\"pack wrote past the frame {i}\\n\"); bad = 1; }}",
+            f"    if (!uprise_id_known(UPRISE_ID_{m.name})) bad = 1;"]
+        if m.reserved:  # the generated reserved-byte check: 1 on a packed frame, 0 on any non-zero byte
+            a, b = m.reserved[-1]
+            lines += [f"    if (!uprise_reserved_zero_{m.lname}(d)) {{ printf(\"reserved check {i}\\n\"); bad = 1; }}",
+                      f"    e[{b - 1}] = 0x01u;",
+                      f"    if (uprise_reserved_zero_{m.lname}(e)) {{ printf(\"reserved miss {i}\\n\"); bad = 1; }}"]
+        lines += ["  }"]
     lines += ["  if (uprise_id_known(0x7FFu)) bad = 1;", "  return bad;", "}"]
     return "\n".join(lines) + "\n"
 
@@ -182,7 +189,7 @@ def test_dbc_decodes_like_the_codec(schema, c_output, tmp_path):
     vecs, rows = c_output
     for (m, vals), (name, data) in zip(vecs, rows):
         dm = db.get_message_by_frame_id(m.id)
-        assert dm.name == m.name and dm.length == 8
+        assert dm.name == m.name and dm.length == m.length and dm.is_fd == m.fd
         got = dm.decode(data, decode_choices=False)
         want = codec.physical(m.name, vals)
         assert got == pytest.approx(want, rel=0, abs=0), m.name
@@ -229,3 +236,66 @@ def test_request_frames_round_trip(schema):
     deq = codec.dequantise_inputs(raw)
     for k, v in phys.items():
         assert abs(deq[k] - v) <= 2.0 ** -(QF[k] + 1)
+
+
+def test_state_fd_is_one_48_byte_fd_frame(schema, tmp_path):
+    """STATE_FD (0x128): the whole step in one CAN FD frame, same Q formats as the classic parts."""
+    import struct
+
+    codec = Codec(QF, schema)
+    m = schema.by_name("STATE_FD")
+    assert (m.id, m.length, m.fd, m.reserved) == (0x128, 48, True, ((35, 48),))
+    phys = {"x": 0.1, "xdot": -0.2, "theta": 0.03, "thetadot": -0.4, "x_d": 1.0, "xdot_d": 0.5,
+            "xddot_d": -0.25, "phi": 0.1745}
+    raw = codec.quantise_inputs(phys)
+    frames = codec.request_frames(raw, seq=65538, cmd=1, fd=True)
+    assert len(frames) == 1 and frames[0][0] == 0x128 and len(frames[0][1]) == 48
+    data = frames[0][1]
+    order = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
+    assert struct.unpack_from("<8iHB", data) == (*(raw[k] for k in order), 2, 1)
+    assert data[35:] == bytes(13)
+    # the same bytes as the classic parts carry, in uprise_law_in_t order
+    classic = codec.request_frames(raw, seq=2, cmd=1)
+    assert data[:32] == b"".join(d for _, d in classic[:4])
+    assert data[32:35] == classic[4][1][:3]
+    back, seq, cmd = codec.parse_request(frames)
+    assert back == raw and (seq, cmd) == (2, 1)
+    with pytest.raises(UserError, match="40 bytes, expected 48"):
+        codec.unpack("STATE_FD", data[:40])
+    text = proto.render_c_header(schema, QF, tmp_path).read_text()
+    for name in ["UPRISE_ID_STATE_FD 0x128u", "UPRISE_LEN_STATE_FD 48u", "UPRISE_LEN_TORQUE 8u",
+                 "uprise_pack_state_fd(uint8_t d[48], int32_t x, int32_t xdot, int32_t theta, int32_t thetadot, "
+                 "int32_t x_d, int32_t xdot_d, int32_t xddot_d, int32_t phi, uint16_t seq, uint8_t cmd)",
+                 "uprise_reserved_zero_state_fd(const uint8_t d[48])", "case UPRISE_ID_STATE_FD:"]:
+        assert name in text, name
+
+
+def test_state_fd_in_the_dbc(schema, tmp_path):
+    cantools = pytest.importorskip("cantools")
+    codec = Codec(QF, schema)
+    path = proto.render_dbc(schema, QF, tmp_path / "uprise.dbc")
+    assert 'BA_ "VFrameFormat" BO_ 296 14;' in path.read_text()  # StandardCAN_FD
+    db = cantools.database.load_file(str(path))
+    dm = db.get_message_by_frame_id(0x128)
+    assert dm.name == "STATE_FD" and dm.is_fd and dm.length == 48
+    assert not any(x.is_fd for x in db.messages if x.frame_id != 0x128)
+    raw = {"x": -5, "xdot": 7, "theta": 1 << 27, "thetadot": -(1 << 20), "x_d": 3, "xdot_d": -3,
+           "xddot_d": 9, "phi": -(1 << 26)}
+    (_, data), = codec.request_frames(raw, seq=513, cmd=0, fd=True)
+    got = dm.decode(data, decode_choices=False)
+    assert got == pytest.approx(codec.physical("STATE_FD", dict(raw, seq=513, cmd=0)), rel=0, abs=0)
+    assert got["theta"] == 0.5 and got["seq"] == 513
+    assert dm.encode(got, scaling=True, strict=False) == data
+
+
+@pytest.mark.parametrize("extra, msg", [
+    ("len = 12\n", "len 12 > 8 needs fd = true"),
+    ("len = 40\nfd = true\n", "len 40 is not a CAN"),
+    ("fd = 1\n", "fd must be true or false"),
+])
+def test_bad_frame_length_in_schema_is_rejected(tmp_path, extra, msg):
+    p = tmp_path / "m.toml"
+    p.write_text('[[message]]\nid=0x128\nname="A"\nsender="HARNESS"\n' + extra +
+                 'signals=[{name="a",offset=0,ctype="int32_t"}]\nreserved=[[4, 8]]\n')
+    with pytest.raises(UserError, match=msg):
+        proto.load_schema(p)
