@@ -162,7 +162,7 @@ class Runner:
         self._q_tau = 2.0 ** -law.qformats["tau"]
         self._timeout_code = self.codec.schema.enums["fault"]["TIMEOUT"]
         self._device_timeout = (law.timeout_ms if law.timeout_ms is not None else self.cfg.limits.timeout_ms) / 1e3
-        self._gap = 0.0               # s between the last two COMMITs we sent
+        self._prev_sent: float | None = None   # when the previous step's frames started to go out
         self.fd = bool(getattr(link, "fd", False))  # CAN FD link: one STATE_FD frame per step
 
     # -- events -------------------------------------------------------------------
@@ -199,12 +199,14 @@ class Runner:
                 continue
             if isinstance(msg, Status):
                 self.stats.status_frames += 1
-                if msg.fault == self._timeout_code and self._gap >= 0.9 * self._device_timeout:
-                    # We ourselves left the device without a step for longer than its timeout
-                    # (a pause of this process): TIMEOUT is the right answer, not a device fault.
+                # The device cannot have seen the step we are waiting for before we sent it, so
+                # it may rightly time out if the previous step was sent a timeout ago or more:
+                # our own pause, or a delay on the link or the host (judged by the deadline).
+                quiet = t_rx - self._prev_sent if self._prev_sent is not None else 0.0
+                if msg.fault == self._timeout_code and quiet >= 0.9 * self._device_timeout:
                     self.stats.harness_stalls += 1
-                    self._event(step, "harness_stall", f"device reported TIMEOUT after a {self._gap * 1e3:.1f} ms "
-                                                       f"gap between our steps (timeout {self._device_timeout * 1e3:.0f} ms)")
+                    self._event(step, "harness_stall", f"device reported TIMEOUT {quiet * 1e3:.1f} ms after our "
+                                                       f"previous step (its timeout: {self._device_timeout * 1e3:.0f} ms)")
                 elif msg.fault:
                     self._fault(step, msg.fault, "STATUS")
                 continue
@@ -254,7 +256,6 @@ class Runner:
         bar = _Progress(n, self.label, self.opt.progress)
         silent = 0
         t_start = time.perf_counter()
-        t_prev = None
         for k in range(n):
             obs = loop.observe()
             raw = codec.quantise_inputs(obs)
@@ -270,10 +271,8 @@ class Runner:
                 t0 = time.perf_counter()
                 deadline_at = t0 + self.deadline
             link.send_frames(frames)
-            t_sent = time.perf_counter()
-            self._gap = 0.0 if t_prev is None else t_sent - t_prev
-            t_prev = t_sent
             reply, t_rx = self._wait_torque(k, seq, t0)
+            self._prev_sent = t0
             st.steps += 1
             if reply is None:
                 st.no_reply += 1

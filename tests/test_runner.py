@@ -81,6 +81,9 @@ class FakeDevice(threading.Thread):
             return
         elif bad and m == "malformed":
             self.link.send_frames([(reply_id, reply[:6]), (0x555, bytes(8))])
+        elif bad and m == "false_timeout":   # says TIMEOUT although steps keep coming every ms
+            self.link.send_frames([(0x131, self.codec.pack("STATUS", fault=3, mode=2, last_seq=seq,
+                                                           rx_frames=0, bad_frames=0))])
         elif bad and m == "fault":
             reply = self.codec.pack("TORQUE", seq=seq, flags=0, fault=4, tau=0)
             self.link.send_frames([(0x131, self.codec.pack("STATUS", fault=4, mode=2, last_seq=seq,
@@ -121,6 +124,7 @@ def test_correct_device_passes_and_says_cffi_was_not_checked(tmp_path, capsys):
     ("late", ("late_replies",)),
     ("malformed", ("bad_frames",)),
     ("fault", ("fault_steps",)),
+    ("false_timeout", ("faults_seen", "TIMEOUT")),
 ])
 def test_misbehaving_device_fails_the_run(tmp_path, mode, counter):
     rc, rep = run_cli(tmp_path, mode)
