@@ -32,7 +32,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario name (e.g. paper-stabilize) or TOML path")
     p.add_argument("--dut", choices=DUTS, default="reference", help="device under test (default: reference)")
     p.add_argument("--link", help="socketcan:vcan0 | virtual:NAME | serial:PATH[@BAUD] | serial:socket://HOST:PORT")
-    p.add_argument("--fd", action="store_true", help="CAN FD frames on a CAN link")
+    p.add_argument("--fd", action="store_true",
+                   help="CAN FD on a CAN link: one 48-byte STATE_FD frame per step (same as a ',fd' link suffix); "
+                        "--dut host starts the host port with --fd")
     p.add_argument("--law", metavar="DIR", help="generated law folder (manifest.json: Q formats, error bound; cffi build)")
     p.add_argument("--cffi", choices=("auto", "on", "off"), default="auto",
                    help="bit-exact check against the cffi build of the law (auto: when --law is given and it builds)")
@@ -78,7 +80,12 @@ def open_dut(args, codec, controller):
     launch = getattr(mod, "launch", None)
     if launch is None:
         raise UserError(f"--dut {args.dut}: {modname} has no launch(link=, law_dir=, config=)")
-    with launch(link=args.link, law_dir=args.law, config=controller.cfg) as spec:
+    kw = {}
+    if args.fd or (args.link or "").endswith(",fd"):
+        if args.dut != "host":
+            raise UserError(f"--fd: --dut {args.dut} talks serial; CAN FD needs --dut host or board with a CAN link")
+        kw["fd"] = True
+    with launch(link=args.link, law_dir=args.law, config=controller.cfg, **kw) as spec:
         with parse_link(spec, log=args.log, fd=args.fd) as link:
             yield link
 

@@ -1,9 +1,11 @@
 """Device under test: the firmware's Linux host port (firmware/hostport) as a process.
 
 ``HostDut(exe).start(link)`` runs ``uprise-fw-host`` on a pty (``link="pty"``, the
-default) or a SocketCAN interface (``link="socketcan:vcan0"`` or ``"can0"``) and returns
-what the harness needs: ``{"pty": "/dev/pts/N"}`` or ``{"can": "vcan0"}``, plus the
-link spec for hil.links.parse_link under ``"spec"``. ``launch()`` is the context manager
+default) or a SocketCAN interface (``link="socketcan:vcan0"`` or ``"can0"``; a ``,fd``
+suffix, ``"socketcan:vcan0,fd"``, or ``fd=True`` starts it with ``--fd``: CAN FD frames,
+one STATE_FD per step) and returns what the harness needs: ``{"pty": "/dev/pts/N"}`` or
+``{"can": "vcan0", "fd": bool}``, plus the link spec for hil.links.parse_link under
+``"spec"`` (with ``,fd`` when FD, so the harness opens an FD socket too). ``launch()`` is the context manager
 hil/cmd_run.py uses: it builds the host port from a law folder and yields the spec.
 """
 from __future__ import annotations
@@ -32,10 +34,12 @@ class HostDut:
         self.proc: subprocess.Popen | None = None
         self.info: dict = {}
 
-    def start(self, link: str | None = "pty") -> dict:
+    def start(self, link: str | None = "pty", fd: bool = False) -> dict:
         if self.proc is not None:
             raise UserError("host DUT already running")
         link = link or "pty"
+        if link.endswith(",fd"):
+            link, fd = link[:-3], True
         if link in ("pty", "serial:pty"):
             args, want = ["--pty"], "PTY"
         elif link.startswith("serial:"):
@@ -44,7 +48,9 @@ class HostDut:
             iface = link.partition(":")[2] if link.startswith("socketcan:") else link
             if not iface or "/" in iface:
                 raise UserError(f"bad host DUT link {link!r}: use pty, serial:PATH or socketcan:IFACE")
-            args, want = ["--can", iface], "CAN"
+            args, want = ["--can", iface, *(["--fd"] if fd else [])], "CAN"
+        if fd and want != "CAN":
+            raise UserError(f"host DUT link {link!r}: CAN FD needs a CAN link (socketcan:IFACE,fd)")
         self.proc = subprocess.Popen([str(self.exe), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, bufsize=1)
         line = self._first_line()
@@ -57,7 +63,9 @@ class HostDut:
         elif want == "SERIAL":
             self.info = {"serial": value, "spec": f"serial:{value}"}
         else:
-            self.info = {"can": value, "spec": f"socketcan:{value}"}
+            iface, _, mode = value.partition(" ")
+            is_fd = mode == "fd"
+            self.info = {"can": iface, "fd": is_fd, "spec": f"socketcan:{iface}" + (",fd" if is_fd else "")}
         return self.info
 
     def _first_line(self) -> str:
@@ -114,8 +122,10 @@ def _law_dir_or_generate(law_dir, config, tmp: Path) -> Path:
 
 
 @contextlib.contextmanager
-def launch(link: str | None = None, law_dir=None, config=None):
-    """Build the host port for ``law_dir`` and run it; yields a hil link spec."""
+def launch(link: str | None = None, law_dir=None, config=None, fd: bool = False):
+    """Build the host port for ``law_dir`` and run it; yields a hil link spec.
+
+    CAN FD: ``link="socketcan:vcan0,fd"`` or ``fd=True``; the yielded spec ends in ``,fd``."""
     from codegen.firmware import build_hostport
 
     tmp = Path(tempfile.mkdtemp(prefix="uprise-dut-host-"))
@@ -123,7 +133,7 @@ def launch(link: str | None = None, law_dir=None, config=None):
         law = _law_dir_or_generate(law_dir, config, tmp)
         exe = build_hostport(law, tmp / "build")
         with HostDut(exe) as dut:
-            info = dut.start(link or "pty")
+            info = dut.start(link or "pty", fd=fd)
             time.sleep(0.05)  # the boot STATUS is written before the harness opens the pty
             yield info["spec"]
     finally:

@@ -142,8 +142,45 @@ static void run_step(uint16_t seq, uint8_t cmd)
     status_if_changed();
 }
 
+/* STATE_FD (CAN FD only): one frame = the four parts + COMMIT. Validated like the classic
+ * path (length, cmd) and stricter on the reserved bytes (must be 0: a non-zero byte means a
+ * sender with a newer layout). An invalid frame is ignored whole (BAD_FRAME), a
+ * half-assembled classic step is left as it is. A valid STATE_FD while classic parts are
+ * pending discards those parts (they can never complete a step now) and counts that as
+ * one bad frame (STATUS.bad_frames, fault BAD_FRAME until this very step clears it); the
+ * STATE_FD step itself then runs and replies TORQUE. */
+static void on_state_fd(const uint8_t *data, uint8_t len)
+{
+    uint16_t seq = 0u;
+    uint8_t cmd = 0u;
+    uprise_law_in_t in = {0, 0, 0, 0, 0, 0, 0, 0};
+
+    if (len != UPRISE_LEN_STATE_FD || uprise_reserved_zero_state_fd(data) == 0) {
+        app_on_bad_frame();
+        return;
+    }
+    uprise_unpack_state_fd(data, &in.x, &in.xdot, &in.theta, &in.thetadot, &in.x_d, &in.xdot_d,
+                           &in.xddot_d, &in.phi, &seq, &cmd);
+    if (cmd != UPRISE_CMD_RUN && cmd != UPRISE_CMD_RESET) {
+        app_on_bad_frame();
+        return;
+    }
+    if (g.parts != 0u) {
+        g.parts = 0u;
+        app_on_bad_frame();
+    }
+    g.rx_frames++;
+    g.in = in;
+    g.parts = PARTS_ALL;
+    run_step(seq, cmd);
+}
+
 void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
 {
+    if (id == UPRISE_ID_STATE_FD) {
+        on_state_fd(data, len);
+        return;
+    }
     if (len != UPRISE_FRAME_LEN) {
         app_on_bad_frame();
         return;

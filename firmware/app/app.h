@@ -9,7 +9,8 @@
 void app_init(uint8_t boot_fault);
 
 /* One received frame (CAN frame or serial record). Validated here: unknown id or
- * len != UPRISE_FRAME_LEN or a bad field -> fault BAD_FRAME, frame ignored. */
+ * len != UPRISE_FRAME_LEN (UPRISE_LEN_STATE_FD = 48 for the CAN FD STATE_FD) or a bad
+ * field -> fault BAD_FRAME, frame ignored. data holds len bytes. */
 void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len);
 
 /* The link layer dropped something it could not decode (CRC, COBS, overrun, bus error). */
@@ -25,7 +26,7 @@ int32_t app_torque_command(void);
 /* Current fault code (latched first, else transient). */
 uint8_t app_fault(void);
 
-/* Provided by the board or host port: send one 8-byte frame on the active link. */
+/* Provided by the board or host port: send one 8-byte (classic) frame on the active link. */
 void transport_send(uint32_t id, const uint8_t *data, uint8_t len);
 
 #endif

@@ -37,6 +37,7 @@ static int g_fd = -1;
 static serlink_t g_ser;
 static volatile sig_atomic_t g_stop = 0;
 static unsigned long g_tx_dropped = 0u;
+static int g_can_fd = 0; /* --fd: CAN_RAW_FD_FRAMES on, STATE_FD accepted */
 
 static int64_t now_ns(void)
 {
@@ -78,6 +79,8 @@ static void link_write(const uint8_t *buf, size_t len)
     }
 }
 
+/* Replies (TORQUE, STATUS) are classic 8-byte frames on both classic and FD sockets, so a
+ * classic-only listener (candump without -fd, a bxCAN node) still reads them. */
 void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
 {
     if (g_kind == LINK_CAN) {
@@ -92,10 +95,12 @@ void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
     }
 }
 
-static int open_can(const char *ifname)
+static int open_can(const char *ifname, int fd_frames)
 {
     static const canid_t ids[] = {UPRISE_ID_STATE_X, UPRISE_ID_STATE_TH, UPRISE_ID_REF_X,
-                                  UPRISE_ID_REF_A, UPRISE_ID_COMMIT};
+                                  UPRISE_ID_REF_A, UPRISE_ID_COMMIT, UPRISE_ID_STATE_FD};
+    /* classic: the five ids of the bxCAN filter banks; --fd: STATE_FD too */
+    const size_t n_ids = fd_frames ? sizeof ids / sizeof ids[0] : sizeof ids / sizeof ids[0] - 1u;
     struct can_filter filt[sizeof ids / sizeof ids[0]];
     struct sockaddr_can addr;
     struct ifreq ifr;
@@ -113,13 +118,21 @@ static int open_can(const char *ifname)
     if (ioctl(fd, SIOCGIFINDEX, &ifr) < 0) {
         die("no such CAN interface", ifname);
     }
-    /* Same acceptance as the bxCAN filter banks: exactly our five standard ids, no RTR. */
-    for (size_t i = 0u; i < sizeof ids / sizeof ids[0]; i++) {
+    /* Same acceptance as the bxCAN filter banks: exactly our standard ids, no RTR. */
+    for (size_t i = 0u; i < n_ids; i++) {
         filt[i].can_id = ids[i];
         filt[i].can_mask = CAN_SFF_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG;
     }
-    if (setsockopt(fd, SOL_CAN_RAW, CAN_RAW_FILTER, filt, sizeof filt) < 0) {
+    if (setsockopt(fd, SOL_CAN_RAW, CAN_RAW_FILTER, filt, (socklen_t)(n_ids * sizeof filt[0])) < 0) {
         die("CAN_RAW_FILTER", strerror(errno));
+    }
+    if (fd_frames) {
+        int on = 1;
+        if (setsockopt(fd, SOL_CAN_RAW, CAN_RAW_FD_FRAMES, &on, sizeof on) < 0) {
+            fprintf(stderr, PROG ": error: CAN interface %s: cannot enable CAN FD frames (%s)\n",
+                    ifname, strerror(errno));
+            exit(2);
+        }
     }
     memset(&addr, 0, sizeof addr);
     addr.can_family = AF_CAN;
@@ -127,8 +140,16 @@ static int open_can(const char *ifname)
     if (bind(fd, (struct sockaddr *)&addr, sizeof addr) < 0) {
         die("cannot bind to CAN interface", ifname);
     }
+    if (fd_frames) {
+        /* the interface itself must carry FD frames (vcan: MTU 72 = CANFD_MTU) */
+        if (ioctl(fd, SIOCGIFMTU, &ifr) < 0 || ifr.ifr_mtu != (int)CANFD_MTU) {
+            fprintf(stderr, PROG ": error: CAN interface %s is not CAN FD capable (MTU %d, need %d)\n",
+                    ifname, ifr.ifr_mtu, (int)CANFD_MTU);
+            exit(2);
+        }
+    }
     (void)fcntl(fd, F_SETFL, fcntl(fd, F_GETFL) | O_NONBLOCK);
-    printf("CAN %s\n", ifname);
+    printf(fd_frames ? "CAN %s fd\n" : "CAN %s\n", ifname);
     return fd;
 }
 
@@ -183,24 +204,28 @@ static int open_pty(void)
 
 static void usage(void)
 {
-    die("usage: " PROG " (--can IFACE | --serial PATH | --pty)", NULL);
+    die("usage: " PROG " (--can IFACE [--fd] | --serial PATH | --pty)", NULL);
 }
 
 static void handle_rx(void)
 {
     if (g_kind == LINK_CAN) {
         for (int k = 0; k < 64; k++) { /* bounded batch, poll() brings us back */
-            struct can_frame f;
-            ssize_t n = read(g_fd, &f, sizeof f);
+            /* canfd_frame: a classic frame (CAN_MTU bytes, len = can_dlc at the same offset)
+             * and, with --fd, an FD frame (CANFD_MTU bytes) both fit. */
+            struct canfd_frame f;
+            ssize_t n = read(g_fd, &f, g_can_fd ? sizeof f : (size_t)CAN_MTU);
             if (n < 0) {
                 return;
             }
-            if (n != (ssize_t)sizeof f || (f.can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG)) != 0u ||
-                f.can_dlc > CAN_MAX_DLEN) {
+            int ok_size = n == (ssize_t)CAN_MTU || (g_can_fd && n == (ssize_t)CANFD_MTU);
+            size_t max_len = (n == (ssize_t)CANFD_MTU) ? (size_t)CANFD_MAX_DLEN : (size_t)CAN_MAX_DLEN;
+            if (!ok_size || (f.can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG)) != 0u ||
+                f.len > max_len) {
                 app_on_bad_frame();
                 continue;
             }
-            app_on_frame(f.can_id & CAN_SFF_MASK, f.data, f.can_dlc);
+            app_on_frame(f.can_id & CAN_SFF_MASK, f.data, f.len);
         }
     } else {
         uint8_t buf[256];
@@ -235,9 +260,10 @@ static void run_due_ticks(int64_t *next_tick, int64_t period_ns)
 int main(int argc, char **argv)
 {
     setvbuf(stdout, NULL, _IOLBF, 0);
-    if (argc == 3 && strcmp(argv[1], "--can") == 0) {
+    if ((argc == 3 || (argc == 4 && strcmp(argv[3], "--fd") == 0)) && strcmp(argv[1], "--can") == 0) {
         g_kind = LINK_CAN;
-        g_fd = open_can(argv[2]);
+        g_can_fd = (argc == 4);
+        g_fd = open_can(argv[2], g_can_fd);
     } else if (argc == 3 && strcmp(argv[1], "--serial") == 0) {
         g_kind = LINK_SERIAL;
         g_fd = open_serial(argv[2]);
