@@ -5,6 +5,7 @@ reference, and the closed-loop trajectory within 1 mm / 1 mrad of the float refe
 """
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -82,6 +83,52 @@ def test_host_firmware_over_vcan0(scenario, law_dir):
     assert_all_checks(rep, load_scenario(scenario).n_steps)
     assert_tracks_reference(scenario, tr)
     print(f"\n{scenario} over vcan0: {rep['steps_per_s']:.0f} steps/s, p50 {rep['latency_ms']['p50']} ms")
+
+
+@pytest.mark.vcan
+@pytest.mark.parametrize("scenario", ["paper-stabilize"])
+def test_host_firmware_over_vcan0_can_fd(scenario, law_dir):
+    """The same closed loop with CAN FD: one 48-byte STATE_FD frame per step, TORQUE back."""
+    if not _has_vcan0():
+        pytest.skip("no vcan0 here: run inside `python3 -m hil.vcan -- pytest -m vcan` (./run test does)")
+    rep, tr = run_closed_loop(scenario, dut_host.launch, "socketcan:vcan0,fd", law_dir)
+    n = load_scenario(scenario).n_steps
+    assert_all_checks(rep, n)
+    assert_tracks_reference(scenario, tr)
+    assert rep["can_fd"] is True and rep["link"] == "socketcan:vcan0,fd"
+    assert rep["link_stats"]["tx_frames"] == n  # one request frame per step, not five
+    print(f"\n{scenario} over vcan0 CAN FD: {rep['steps_per_s']:.0f} steps/s, p50 {rep['latency_ms']['p50']} ms")
+
+
+@pytest.mark.vcan
+def test_hil_run_cli_can_fd_with_readable_log(law_dir, tmp_path):
+    """`hil run --dut host --link socketcan:vcan0 --fd --log run.log`: passes, and the log is
+    candump -L with FD frames (`128##...`) that python-can and cantools read back."""
+    if not _has_vcan0():
+        pytest.skip("no vcan0 here: run inside `python3 -m hil.vcan -- pytest -m vcan` (./run test does)")
+    import json
+
+    import can
+    import cantools
+
+    log, js = tmp_path / "run.log", tmp_path / "rep.json"
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "paper-stabilize", "--dut", "host",
+                        "--link", "socketcan:vcan0", "--fd", "--law", str(law_dir), "--steps", "200",
+                        "--log", str(log), "--json", str(js)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    rep = json.loads(js.read_text())
+    assert rep["pass"] and rep["can_fd"] and rep["cffi_check"]["checked"] == 200
+    text = log.read_text()
+    assert " 128##" in text and " 120#" not in text and " 124#" not in text
+    msgs = list(can.LogReader(str(log)))
+    req = [m for m in msgs if m.arbitration_id == 0x128]
+    tq = [m for m in msgs if m.arbitration_id == 0x130]
+    assert len(req) == 200 and all(m.is_fd and len(m.data) == 48 and not m.is_rx for m in req)
+    assert len(tq) == 200 and all(m.is_rx and len(m.data) == 8 for m in tq)
+    db = cantools.database.load_file(os.path.join(str(law_dir), "uprise.dbc"))
+    first = db.decode_message(0x128, bytes(req[0].data))
+    assert first["seq"] == 1 and str(first["cmd"]) == "RESET"
+    assert [db.decode_message(0x130, bytes(m.data))["seq"] for m in tq] == list(range(1, 201))
 
 
 @pytest.mark.qemu
