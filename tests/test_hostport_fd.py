@@ -141,7 +141,7 @@ def test_state_fd_step_is_bit_exact_and_echoes_seq(dut, claw):
     ("reserved byte 35 != 0", state_fd(5, reserved=b"\x01" + bytes(12))),
     ("reserved byte 47 != 0", state_fd(5, reserved=bytes(12) + b"\x80")),
     ("cmd 7", state_fd(5, cmd=7)),
-])
+], ids=lambda v: v if isinstance(v, str) else "")
 def test_bad_state_fd_is_bad_frame_without_torque(dut, what, data):
     dut.send(ID_STATE_FD, state_fd(4, cmd=1))
     (_, _, fault, _), _ = dut.torque(4)
