@@ -36,6 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("hil: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:          # `hil run ... | head`: the reader left, not an error of ours
+        sys.stderr.close()
+        return 0
     except Exception as exc:  # noqa: BLE001 -- every user error becomes one line
         from host.errors import UserError
         from hil.vcan import VcanError

@@ -109,15 +109,44 @@ def _deadline(args, cfg) -> float | None:
     return cfg.limits.timeout_ms / 1e3
 
 
+def _generate_law(dut: str, cfg) -> Path:
+    """No --law: generate the law the device will be built from, so the harness checks the
+    device against exactly that C (cffi) and knows its Q formats and error bound."""
+    import tempfile
+
+    from codegen.generate import generate
+
+    if dut == "qemu":
+        from hil.dut_qemu import QEMU_TIMEOUT_MS
+
+        if cfg.limits.timeout_ms < QEMU_TIMEOUT_MS:
+            cfg = cfg.replace(limits={"timeout_ms": QEMU_TIMEOUT_MS})
+    out = Path(tempfile.mkdtemp(prefix="uprise-law-"))
+    return generate(cfg, out)
+
+
 def run_command(args) -> int:
-    from hil.codec import Codec
-    from hil.runner import RunOptions, Runner, load_law, plot_run, summary_lines
-    from host.controller import make_controller
     from host.scenario import load_scenario
 
     if args.steps is not None and args.steps <= 0:
         raise UserError(f"--steps must be positive, got {args.steps}")
     scenario = load_scenario(args.scenario)
+    if args.law is None and args.dut in ("host", "qemu"):
+        import shutil
+
+        args.law = str(_generate_law(args.dut, scenario.config))
+        try:
+            return _run(args, scenario)
+        finally:
+            shutil.rmtree(args.law, ignore_errors=True)
+    return _run(args, scenario)
+
+
+def _run(args, scenario) -> int:
+    from hil.codec import Codec
+    from hil.runner import RunOptions, Runner, load_law, plot_run, summary_lines
+    from host.controller import make_controller
+
     want = args.cffi
     if args.dut == "reference" and want == "auto":
         want = "off"

@@ -208,7 +208,7 @@ class Runner:
                     self._event(step, "harness_stall", f"device reported TIMEOUT {quiet * 1e3:.1f} ms after our "
                                                        f"previous step (its timeout: {self._device_timeout * 1e3:.0f} ms)")
                 elif msg.fault:
-                    self._fault(step, msg.fault, "STATUS")
+                    self._fault(step, msg.fault, f"STATUS ({quiet * 1e3:.1f} ms after our previous step)")
                 continue
             if msg.seq != seq:
                 self.stats.stale_seq += 1

@@ -28,7 +28,6 @@
 #include "uprise_proto.h"
 
 #define PROG "uprise-fw-host"
-#define MAX_CATCHUP_TICKS UPRISE_CONTROL_HZ /* after a stall, run at most one second of ticks */
 
 enum link_kind { LINK_NONE, LINK_CAN, LINK_SERIAL };
 
@@ -238,23 +237,24 @@ static void handle_rx(void)
     }
 }
 
-/* Every control tick that is due by now; after a long stall (the process was stopped) at
- * most MAX_CATCHUP_TICKS of them, then the schedule restarts from now. */
-static void run_due_ticks(int64_t *next_tick, int64_t period_ns)
+/* The control tick, from CLOCK_MONOTONIC. At most one tick per call: a tick that could not
+ * run on time is dropped and the schedule restarts from now. In CI the host port runs in a
+ * user-mode Linux guest where a process's clock can jump 20 ms ahead while the harness's
+ * frames keep arriving every millisecond; catching up would count that jump as 20 ticks
+ * without a COMMIT, a TIMEOUT the link never had. The cost: when the process itself stalls,
+ * it notices a real timeout later than the MCU (whose SysTick never stalls) would. */
+static void run_due_tick(int64_t *next_tick, int64_t period_ns)
 {
     int64_t now = now_ns();
-    uint32_t n = 0u;
-    while (now >= *next_tick && n < (uint32_t)MAX_CATCHUP_TICKS) {
-        app_on_tick();
-        *next_tick += period_ns;
-        n++;
+    if (now < *next_tick) {
+        return;
     }
+    app_on_tick();
+    *next_tick += period_ns;
     if (now >= *next_tick) {
-        *next_tick = now + period_ns;
+        *next_tick = now + period_ns; /* more than one period late: drop the missed ticks */
     }
-    if (n != 0u) {
-        serlink_flush(&g_ser);
-    }
+    serlink_flush(&g_ser);
 }
 
 int main(int argc, char **argv)
@@ -282,10 +282,8 @@ int main(int argc, char **argv)
     (void)sigaction(SIGINT, &sa, NULL);
     signal(SIGPIPE, SIG_IGN);
 
-    /* The tick comes from CLOCK_MONOTONIC, not from a timerfd: a virtualised kernel (UML
-     * in CI) may deliver timerfd expirations late and in bursts of 20+ while frames still
-     * flow, which would count as a TIMEOUT the device never had. Reading the clock before
-     * every frame applies exactly the ticks that are due, in order with the frames. */
+    /* The tick comes from CLOCK_MONOTONIC (run_due_tick), not from a timerfd: UML delivered
+     * timerfd expirations late and in bursts of 20+ while frames still flowed. */
     const int64_t period_ns = 1000000000 / (int64_t)UPRISE_CONTROL_HZ;
     int64_t next_tick = now_ns() + period_ns;
 
@@ -293,7 +291,7 @@ int main(int argc, char **argv)
     serlink_flush(&g_ser);
 
     while (!g_stop) {
-        run_due_ticks(&next_tick, period_ns);
+        run_due_tick(&next_tick, period_ns);
         int64_t wait_ns = next_tick - now_ns();
         if (wait_ns < 0) {
             wait_ns = 0;
@@ -307,7 +305,7 @@ int main(int argc, char **argv)
             }
             die("poll", strerror(errno));
         }
-        run_due_ticks(&next_tick, period_ns);
+        run_due_tick(&next_tick, period_ns);
         if ((p[0].revents & POLLIN) != 0) {
             handle_rx();
         } else if ((p[0].revents & (POLLERR | POLLNVAL)) != 0) {
