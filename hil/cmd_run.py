@@ -179,7 +179,14 @@ def _run(args, scenario) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
     if args.plot:
-        for p in plot_run(runner, args.plot):
+        from host.plots import plot_scenario
+        from host.sim import simulate
+
+        paths = plot_run(runner, args.plot)
+        if runner.loop.done:   # the paper's figures of this closed loop, next to the float run
+            traces = {f"HIL {args.dut}": runner.loop.trace(), "float reference": simulate(scenario)}
+            paths += plot_scenario(scenario, traces, Path(args.plot) / f"{args.dut}-{scenario.name}")
+        for p in paths:
             print(f"  plot: {p}")
     return 0 if rep["pass"] else 1
 
