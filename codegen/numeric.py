@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from codegen import approx
-from codegen.approx import INT32_MAX, fit_q
+from codegen.approx import fit_q
 
 WIRE = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
 
@@ -428,7 +428,7 @@ THETA_D_TARGET = 2.0 ** -25
 
 
 def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
-    from host.model import Coeffs, theta_s
+    from host.model import Coeffs
 
     g = cfg.controller
     env = cfg.envelope

@@ -192,16 +192,10 @@ def _run(args, scenario) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Standalone entry until hil/cli.py lists this module."""
-    p = argparse.ArgumentParser(prog="hil run", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure(p)
-    args = p.parse_args(argv)
-    try:
-        return run_command(args)
-    except UserError as exc:
-        print(f"hil: error: {exc}", file=sys.stderr)
-        return 2
+    """`hil run ARGS` from Python (tests) or `python3 -m hil.cmd_run ARGS`."""
+    from hil.cli import main as hil_main
+
+    return hil_main(["run", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

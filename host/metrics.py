@@ -54,7 +54,7 @@ def stabilize(tr: dict, scenario) -> dict:
 
 
 def terrain(tr: dict, scenario) -> dict:
-    t, x, x_d = tr["t"], tr["x"], tr["x_d"]
+    x, x_d = tr["x"], tr["x_d"]
     ter = scenario.terrain
     segs = []
     starts = (0.0,) + ter.ends
