@@ -185,29 +185,29 @@ def _write(path: Path, text: str) -> None:
 
 
 def generate(cfg, out_dir: str | Path, arith: str = "fixed", proto: bool = True, rounding: str = "nearest") -> Path:
-    """Write the law, manifest.json and (if codegen.proto is importable) uprise_proto.h / uprise.dbc."""
+    """Write the law, manifest.json and (proto=True) uprise_proto.h / uprise.dbc."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     d, files = render(cfg, arith, rounding)
-    for stale in LAW_FILES:
-        if stale not in files and (out / stale).exists():
-            (out / stale).unlink()
-    for name, text in files.items():
-        _write(out / name, text)
-    extra: dict[str, str] = {}
-    if proto:
-        try:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for stale in LAW_FILES:
+            if stale not in files and (out / stale).exists():
+                (out / stale).unlink()
+        for name, text in files.items():
+            _write(out / name, text)
+        extra: dict[str, str] = {}
+        if proto:
             from codegen import proto as proto_mod
-        except ImportError:          # the message-schema renderer is another engineer's part
-            proto_mod = None
-        if proto_mod is not None:
+
             schema = proto_mod.load_schema()
             q = d.qformats
             h = proto_mod.render_c_header(schema, q, out)
             db = proto_mod.render_dbc(schema, q, out / "uprise.dbc")
             extra = {h.name: h.read_text(encoding="utf-8"), db.name: db.read_text(encoding="utf-8")}
-    m = manifest(cfg, d, files, extra)
-    _write(out / "manifest.json", json.dumps(m, indent=2, sort_keys=True) + "\n")
+        m = manifest(cfg, d, files, extra)
+        _write(out / "manifest.json", json.dumps(m, indent=2, sort_keys=True) + "\n")
+    except OSError as exc:
+        raise UserError(f"output folder {out}: cannot write ({exc.strerror or exc})") from None
     return out
 
 

@@ -96,6 +96,12 @@ def test_cli_errors(tmp_path, capsys):
     assert not (tmp_path / "b1").exists()
     assert cli_main(["build", "--target", "host", "--board", "f405", "--out", str(tmp_path / "b2")]) == 2
     assert "only with --target stm32" in capsys.readouterr().err and not (tmp_path / "b2").exists()
+    # an output folder that cannot be written: one line, no traceback
+    (tmp_path / "file").write_text("x")
+    for out in ("/proc/uprise-no-such-dir", str(tmp_path / "file")):
+        assert cli_main(["generate", "--out", out]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"codegen: error: output folder {out}: cannot write") and err.count("\n") == 1
 
 
 def test_cli_missing_arm_toolchain_names_the_packages(tmp_path, capsys, monkeypatch):
