@@ -206,12 +206,19 @@ def validate(cfg: Config) -> None:
     if c.switching not in ("tanh", "sign"):
         raise ConfigError(f"controller.switching: must be 'tanh' or 'sign', got {c.switching!r}")
     _positive("rate", cfg.rate, "control_hz", "plant_dt")
+    if cfg.rate.control_hz != round(cfg.rate.control_hz):
+        # the firmware ticks at UPRISE_CONTROL_HZ, an integer: a fractional rate would differ
+        raise ConfigError(f"rate.control_hz: must be a whole number of Hz, got {cfg.rate.control_hz!r}")
     sub = cfg.rate.control_dt / cfg.rate.plant_dt
     if abs(sub - round(sub)) > 1e-9 or round(sub) < 1:
         raise ConfigError(
             f"rate.plant_dt: the control period {cfg.rate.control_dt:g} s must be a whole multiple of it, got {cfg.rate.plant_dt:g} s"
         )
     _positive("limits", cfg.limits, "torque", "timeout_ms")
+    ticks = math.ceil(cfg.limits.timeout_ms * 1e-3 * cfg.rate.control_hz - 1e-9)
+    if ticks > 0xFFFFFFFF:
+        # the firmware counts ticks in a uint32_t: a larger UPRISE_TIMEOUT_TICKS never fires
+        raise ConfigError(f"limits.timeout_ms: at most 2^32 - 1 control periods, got {cfg.limits.timeout_ms!r} ms ({ticks} ticks)")
     _positive("envelope", e, "x", "x_err", "xdot", "xddot_d", "theta", "thetadot", "phi")
     if e.theta >= math.pi / 2:
         raise ConfigError(f"envelope.theta: must be below pi/2 (the robot lies on the ground), got {e.theta!r}")

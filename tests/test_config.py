@@ -38,6 +38,8 @@ def _with(section, field, value):
     ("envelope", "phi", 1.2, r"^envelope\.phi: .* beyond the largest slope with an equilibrium"),
     ("envelope", "theta", 0.2, r"^envelope\.theta: .* does not contain the equilibrium tilt"),
     ("limits", "torque", 0.0, r"^limits\.torque: must be positive"),
+    ("limits", "timeout_ms", 1e14, r"^limits\.timeout_ms: at most 2\^32 - 1 control periods"),
+    ("rate", "control_hz", 999.5, r"^rate\.control_hz: must be a whole number of Hz, got 999\.5$"),
 ])
 def test_bad_field(section, field, value, message):
     with pytest.raises(ConfigError, match=message) as err:
