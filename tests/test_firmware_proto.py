@@ -2,8 +2,8 @@
 
 Independent Python implementation of COBS + CRC-16/CCITT-FALSE + records, so the C
 framing in firmware/common/ is checked against a second implementation of the same spec.
-hil/framing.py (another part) implements the same spec for the harness; when it exists the
-test at the bottom cross-checks the two.
+hil/framing.py implements the same spec for the harness; test_matches_hil_framing
+cross-checks the two.
 """
 from __future__ import annotations
 
@@ -160,17 +160,11 @@ def test_cobs_roundtrip(n):
     assert cobs_decode(enc) == data
 
 
-def test_matches_hil_framing_if_present():
-    framing = pytest.importorskip("hil.framing", reason="hil/framing.py not written yet")
+def test_matches_hil_framing():
+    from hil import framing
+
     recs = step_records(7, (1, -2, 3, -4, 5, -6, 7, -8))
-    enc = getattr(framing, "encode_packet", None) or getattr(framing, "encode", None)
-    if enc is None:
-        pytest.skip("hil.framing has no encode_packet/encode")
-    try:
-        theirs = enc(recs)
-    except TypeError:
-        pytest.skip("hil.framing.encode takes a different argument shape")
-    assert bytes(theirs) == packet(recs)
+    assert bytes(framing.encode_packet(recs)) == packet(recs)
 
 
 # ---- shared by test_firmware_build.py and test_firmware_pil.py ----
@@ -183,12 +177,10 @@ def law_dir_or_skip(tmp_factory):
     env = os.environ.get("UPRISE_LAW_DIR")
     if env:
         return Path(env)
+    from codegen.generate import generate
+    from host.config import load_config
+
     out = tmp_factory.mktemp("law")
-    try:
-        from codegen.generate import generate
-        from host.config import load_config
-    except ImportError:
-        pytest.skip("no generated law: codegen.generate not in the repo (or set UPRISE_LAW_DIR)")
     generate(load_config(), out)  # fixed-point law of the shipped configuration
     return out
 
