@@ -12,9 +12,11 @@ import argparse
 import contextlib
 import importlib
 import json
+import math
 import sys
 from pathlib import Path
 
+from hil.cmd_sim import _writable, plot_dir
 from host.errors import UserError
 
 DUTS = ("host", "qemu", "board", "reference")
@@ -130,6 +132,17 @@ def run_command(args) -> int:
 
     if args.steps is not None and args.steps <= 0:
         raise UserError(f"--steps must be positive, got {args.steps}")
+    if args.tolerance is not None and not (math.isfinite(args.tolerance) and args.tolerance >= 0):
+        raise UserError(f"--tolerance must be a finite number >= 0, got {args.tolerance}")
+    if not (math.isfinite(args.timeout_ms) and args.timeout_ms > 0):
+        raise UserError(f"--timeout-ms must be positive, got {args.timeout_ms}")
+    if args.max_missed is not None and args.max_missed < 0:
+        raise UserError(f"--max-missed must be >= 0, got {args.max_missed}")
+    # output paths are checked before the run, not after it
+    if args.json:
+        _writable(args.json, "--json")
+    if args.plot:
+        plot_dir(args.plot)
     scenario = load_scenario(args.scenario)
     if args.law is None and args.dut in ("host", "qemu"):
         import shutil
@@ -177,7 +190,10 @@ def _run(args, scenario) -> int:
     for line in summary_lines(rep):
         print(line)
     if args.json:
-        Path(args.json).write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
+        try:
+            Path(args.json).write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
+        except OSError as exc:
+            raise UserError(f"--json {args.json}: cannot write ({exc.strerror or exc})") from None
     if args.plot:
         from host.plots import plot_scenario
         from host.sim import simulate

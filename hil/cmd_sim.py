@@ -32,6 +32,18 @@ def _writable(path: str, what: str) -> Path:
     return p
 
 
+def plot_dir(path: str, what: str = "--plot") -> Path:
+    """An output folder for plots: created now, so a bad path fails before a long run."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise UserError(f"{what} {path}: exists and is not a folder")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{what} {path}: cannot create ({exc.strerror or exc})") from None
+    return p
+
+
 def write_trace(path: Path, tr: dict) -> None:
     from host.sim import TRACE_COLUMNS
 
@@ -63,6 +75,8 @@ def run(args) -> int:
 
     json_path = _writable(args.json, "--json") if args.json else None
     trace_path = _writable(args.trace, "--trace") if args.trace else None
+    if args.plot:
+        plot_dir(args.plot)
     cfg = load_config(args.config) if args.config else None
     sc = load_scenario(args.scenario, config=cfg)
     t0 = time.perf_counter()

@@ -209,12 +209,27 @@ def test_reference_dut_plot(tmp_path):
     (["--law", "/nonexistent-law-dir"], "no manifest.json"),
     (["--dut", "reference", "--link", "virtual:x"], "drop --link"),
     (["--steps", "0"], "--steps must be positive"),
-])
+    (["--tolerance", "nan"], "--tolerance must be a finite number >= 0"),
+    (["--tolerance", "-1"], "--tolerance must be a finite number >= 0"),
+    (["--timeout-ms", "0"], "--timeout-ms must be positive"),
+    (["--max-missed", "-1"], "--max-missed must be >= 0"),
+    (["--json", "/tmp"], "--json /tmp: is a directory"),
+    (["--json", "/nonexistent-dir/r.json"], "folder /nonexistent-dir does not exist"),
+    (["--plot", "/proc/no-such-dir"], "--plot /proc/no-such-dir: cannot create"),
+], ids=lambda v: " ".join(v) if isinstance(v, list) else None)
 def test_bad_input_is_a_one_line_error(capsys, argv, msg):
     rc = cmd_run.main([SCENARIO, *argv])
     err = capsys.readouterr().err
     assert rc == 2 and msg in err
     assert len([line for line in err.splitlines() if line.startswith("hil: error")]) == 1
+
+
+def test_plot_path_that_is_a_file_is_refused_before_the_run(tmp_path, capsys):
+    f = tmp_path / "f"
+    f.write_text("")
+    assert cmd_run.main([SCENARIO, "--plot", str(f), "--no-progress"]) == 2
+    err = capsys.readouterr()
+    assert err.err == f"hil: error: --plot {f}: exists and is not a folder\n" and "step" not in err.out
 
 
 def test_unknown_scenario_is_a_user_error(capsys):
