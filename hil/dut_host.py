@@ -43,10 +43,12 @@ class HostDut:
         if link in ("pty", "serial:pty"):
             args, want = ["--pty"], "PTY"
         elif link.startswith("serial:"):
+            if not link.partition(":")[2]:
+                raise UserError(f"bad host DUT link {link!r}: use pty, serial:PATH or socketcan:IFACE")
             args, want = ["--serial", link.partition(":")[2]], "SERIAL"
         else:
             iface = link.partition(":")[2] if link.startswith("socketcan:") else link
-            if not iface or "/" in iface:
+            if not iface or "/" in iface or ":" in iface:
                 raise UserError(f"bad host DUT link {link!r}: use pty, serial:PATH or socketcan:IFACE")
             args, want = ["--can", iface, *(["--fd"] if fd else [])], "CAN"
         if fd and want != "CAN":

@@ -215,3 +215,13 @@ def test_dut_host_missing_binary(tmp_path):
 
     with pytest.raises(UserError, match="not found"):
         HostDut(tmp_path / "nope")
+
+
+@pytest.mark.parametrize("link", ["serial:", "socketcan:", "virtual:x", "can:socketcan:vcan0", "a/b"])
+def test_dut_host_bad_link_is_refused_before_start(host_exe, link):
+    from hil.dut_host import HostDut
+
+    dut = HostDut(host_exe)
+    with pytest.raises(UserError, match="bad host DUT link"):
+        dut.start(link)
+    assert dut.proc is None
