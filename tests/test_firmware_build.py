@@ -122,9 +122,12 @@ def host(host_exe):
     dut = HostDut(host_exe)
     info = dut.start("pty")
     port = serial.Serial(info["pty"], timeout=0.01)
-    yield port, PacketReader(port)
+    rd = PacketReader(port)
+    yield port, rd
     port.close()
     assert dut.stop() == 0, "SIGTERM must give a clean exit"
+    # the pty is open from the first byte on: every packet the host port sent must decode
+    assert rd.bad == [], f"undecodable reply packets: {rd.bad[:3]!r}"
 
 
 def torque(rd):
