@@ -84,6 +84,17 @@ def test_missing_socketcan_interface_is_a_clear_error():
         pytest.fail("opened a CAN interface that does not exist")
 
 
+def test_blf_log_of_a_channel_name_ending_in_a_large_number(tmp_path):
+    """BLF keeps the channel as a u16 parsed from the name's digits: 'x123456' must still log
+    (test_virtual_round_trip_and_logs hit this at random through its uuid channel names)."""
+    import can
+
+    out = tmp_path / "big.blf"
+    with parse_link(f"virtual:{_name()}x123456", log=str(out)) as link:
+        link.send_frames(FRAMES)
+    assert [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(out))] == FRAMES
+
+
 def test_bad_log_extension_is_a_clear_error(tmp_path):
     with pytest.raises(LinkError, match="cannot log to"):
         parse_link(f"virtual:{_name()}", log=str(tmp_path / "x.unknownext"))

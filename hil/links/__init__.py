@@ -104,8 +104,15 @@ class Link:
     def _log(self, can_id: int, data: bytes, ts: float, rx: bool) -> None:
         import can
 
+        channel = self.log_channel
+        if isinstance(self._logger, can.BLFWriter):
+            # BLF stores the channel as a u16 from the name's trailing digits (can.util.channel2int):
+            # a name like "bus123456" would make every write raise; log it on the default channel
+            n = can.util.channel2int(channel)
+            if n is not None and not 0 <= n < 0xFFFF:
+                channel = None
         self._logger(can.Message(timestamp=ts, arbitration_id=can_id, is_extended_id=can_id > 0x7FF,
-                                 data=data, is_rx=rx, channel=self.log_channel,
+                                 data=data, is_rx=rx, channel=channel,
                                  is_fd=len(data) > 8))
 
 
