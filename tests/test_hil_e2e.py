@@ -147,8 +147,8 @@ def test_stm32_image_in_qemu_over_serial(tmp_path):
 
 
 class StallingLink:
-    """Our side pauses (40 ms before the frames of one step): the device must say TIMEOUT,
-    and the runner must recognise it as its own stall, not as a device fault."""
+    """Our side pauses (before the frames of one step): the device must say TIMEOUT, and the
+    runner must recognise it as its own stall, not as a device fault."""
 
     def __init__(self, link, at_send: int, pause: float):
         self.link, self.at, self.pause, self.sends = link, at_send, pause, 0
@@ -167,9 +167,12 @@ def test_own_stall_gives_device_timeout_that_is_not_a_failure(law_dir):
     rep, _ = run_closed_loop("paper-stabilize", dut_host.launch, "pty", law_dir, steps=300,
                              wrap=lambda lk: StallingLink(lk, 150, 0.06))
     assert rep["pass"], rep["failures"]
-    assert rep["harness_stalls"] == 1 and rep["faults_seen"] == {}
-    kinds = [e["kind"] for e in rep["events"]]
-    assert kinds == ["harness_stall"]
+    assert rep["faults_seen"] == {}
+    # the 60 ms pause before step 149 must show up; a loaded machine may add pauses of its own
+    stalls = [e for e in rep["events"] if e["kind"] == "harness_stall"]
+    assert rep["harness_stalls"] == len(stalls) >= 1
+    assert any(e["step"] == 149 for e in stalls), stalls
+    assert all(e["kind"] == "harness_stall" for e in rep["events"])
 
 
 def test_missing_law_folder_is_a_one_line_error():

@@ -184,8 +184,9 @@ def test_reference_dut_realtime_pacing(tmp_path):
     assert rep["mode"] == "realtime" and rep["steps"] == 200
     assert wall >= 0.19   # 200 steps at 1 kHz cannot finish faster than 0.2 s
     assert rep["steps_per_s"] <= 1000 * 1.05
-    # missed periods (ours or the device's) are reported; only --max-missed makes them fail
-    assert rc == 0 and rep["missed_deadlines"] >= 0
+    # missed periods (ours or the device's) are reported; only --max-missed makes them fail,
+    # so this run passes however many periods this machine missed
+    assert rc == 0 and rep["pass"] and isinstance(rep["missed_deadlines"], int)
 
 
 def test_missed_periods_fail_only_beyond_max_missed(tmp_path):

@@ -1,8 +1,9 @@
 """hil.vcan: a real vcan0 (natively or in a UML guest) and its command line.
 
-The ``vcan`` tests boot the guest (about 1 s each here) unless the running kernel already
-has vcan0, in which case they run natively -- the same tests therefore also pass when
-``.ci/run`` runs ``pytest -m vcan`` inside the guest.
+The guest tests boot the guest (about 1 s each here) unless the running kernel already has
+vcan0, in which case they run natively. They are *not* marked ``vcan``: they drive the
+guest from outside, so ``./run test`` runs them in its host stage, where this kernel has no
+CAN and the UML path is the one exercised.
 """
 from __future__ import annotations
 
@@ -72,7 +73,6 @@ def probe(tmp_path_factory):
     return res, out.getvalue().decode(), err.getvalue().decode(), data
 
 
-@pytest.mark.vcan
 def test_guest_has_vcan0_and_frames_flow(probe):
     res, _, err, data = probe
     assert data is not None, f"no result file came back; stderr: {err}"
@@ -80,7 +80,6 @@ def test_guest_has_vcan0_and_frames_flow(probe):
     assert data["frame"] == [0x124, [1, 2, 3, 4, 5, 6, 7, 8]]
 
 
-@pytest.mark.vcan
 def test_exit_status_and_output_come_back(probe):
     res, out, err, _ = probe
     assert res.returncode == 3
@@ -88,7 +87,6 @@ def test_exit_status_and_output_come_back(probe):
     assert "to stderr" in err
 
 
-@pytest.mark.vcan
 def test_guest_keeps_cwd_env_and_has_pty_shm_rmem(probe):
     res, _, _, data = probe
     assert data["cwd"] == str(REPO)
@@ -101,7 +99,6 @@ def test_guest_keeps_cwd_env_and_has_pty_shm_rmem(probe):
         assert res.boot_s is not None and res.boot_s < 10
 
 
-@pytest.mark.vcan
 def test_missing_command_and_timeout():
     _vcan_or_skip()
     err = io.BytesIO()
@@ -241,7 +238,7 @@ def test_shim_pads_short_xstate_writes(tmp_path):
     assert bare.returncode == 1, bare.stdout
 
 
-@pytest.mark.vcan
+@pytest.mark.may_skip  # on a machine with native vcan0 there is no guest to stop
 def test_sigterm_stops_the_guest(tmp_path):
     """A CI job killed with SIGTERM must not leave linux.uml running."""
     import signal
