@@ -96,17 +96,19 @@ def _deadline(args, cfg) -> float | None:
     """Seconds after a step's start by which its reply must be in; None = one control period.
 
     Real time: one control period. Lockstep: the device's own timeout (limits.timeout_ms):
-    a device slower than that could not run the loop at all. The in-process reference and
-    QEMU (an emulator keeps no time: its replies take 1-50 ms) have no deadline in lockstep,
-    only the reply timeout.
+    a device slower than that could not run the loop at all. QEMU (an emulator keeps no
+    time: its replies take 1-50 ms) has no deadline in lockstep, the in-process reference
+    none at all; both keep the reply timeout. Missed periods are counted in real time anyway.
     """
     if args.deadline_ms is not None:
         if args.deadline_ms <= 0:
             raise UserError(f"--deadline-ms must be positive, got {args.deadline_ms}")
         return args.deadline_ms / 1e3
+    if args.dut == "reference":          # in-process: any delay is this process's own pause
+        return float("inf")
     if args.realtime:
         return None
-    if args.dut in ("reference", "qemu"):
+    if args.dut == "qemu":
         return float("inf")
     return cfg.limits.timeout_ms / 1e3
 
