@@ -208,9 +208,8 @@ def test_socketcan_vcan0_round_trip():
     with a, parse_link("socketcan:vcan0") as b:
         a.send_frames(FRAMES)
         assert [b.recv(1.0) for _ in FRAMES] == FRAMES
-        t0 = time.perf_counter()
-        n = 200
+        n = 200          # in order, none lost (speed is hil.bench_hil's business, not a test's)
         for i in range(n):
             a.send_frames([(0x124, bytes([i & 0xFF]) + bytes(7))])
-            assert b.recv(1.0) is not None
-        assert (time.perf_counter() - t0) / n < 0.01
+            got = b.recv(1.0)
+            assert got is not None and got[1][0] == i & 0xFF
