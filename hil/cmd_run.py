@@ -4,7 +4,13 @@
 --dut board      the user's device on --link (nothing is started)
 --dut host|qemu  started by hil/dut_host.py / hil/dut_qemu.py, which yield the link to use
 
-Exit status 0 = pass, 1 = a check failed (wrong/stale/late/missing reply, fault), 2 = bad input.
+The loop runs in the compiled engine (hil/engine) whenever the link has a file descriptor
+(serial tty/pty/socket, SocketCAN); lockstep judges correctness only and reports latency,
+--realtime paces steps at the control rate under SCHED_FIFO when permitted.
+
+Exit status 0 = pass, 1 = a check failed (wrong/stale/missing reply, fault, a device or link
+lost mid-run, late replies in real time), 2 = bad input. The --json report is written before
+the summary is printed, and also when the run ends early.
 """
 from __future__ import annotations
 
@@ -41,11 +47,17 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cffi", choices=("auto", "on", "off"), default="auto",
                    help="bit-exact check against the cffi build of the law (auto: when --law is given and it builds)")
     p.add_argument("--tolerance", type=float, help="N*m, float reference check (default: manifest bound or 1e-3)")
-    p.add_argument("--realtime", action="store_true", help="pace steps at the control rate; count missed deadlines")
-    p.add_argument("--deadline-ms", type=float, help="a reply later than this after the step start is late (default: one control period with --realtime, else the device timeout limits.timeout_ms; none for --dut reference|qemu in lockstep)")
+    p.add_argument("--realtime", action="store_true", help="pace steps at the control rate; late replies fail, missed periods are counted")
+    p.add_argument("--deadline-ms", type=float, help="a reply later than this after it was sent is late (default: one control period with --realtime; in lockstep late replies are only reported, against the device timeout limits.timeout_ms)")
     p.add_argument("--max-missed", type=int, default=None,
                    help="with --realtime: fail when more control periods than this are missed (default: report only)")
-    p.add_argument("--timeout-ms", type=float, default=250.0, help="no reply within this is a missing reply (default 250)")
+    p.add_argument("--timeout-ms", type=float, default=None,
+                   help="no reply within this is a missing reply (default 1000 in lockstep, 250 with --realtime)")
+    p.add_argument("--engine", choices=("auto", "on", "off"), default="auto",
+                   help="compiled loop (auto: when the link has a file descriptor; off: the Python loop)")
+    p.add_argument("--rt-priority", type=int, default=50,
+                   help="with --realtime: SCHED_FIFO priority of the loop and of a started device (0: none; "
+                        "refused without CAP_SYS_NICE: a warning, the run goes on)")
     p.add_argument("--steps", type=int, help="run only the first N steps")
     p.add_argument("--json", metavar="FILE", help="write the report as JSON")
     p.add_argument("--log", metavar="FILE", help="log all traffic (.log = candump -L, .asc, .blf, .csv)")
@@ -87,9 +99,19 @@ def open_dut(args, codec, controller):
         if args.dut != "host":
             raise UserError(f"--fd: --dut {args.dut} talks serial; CAN FD needs --dut host or board with a CAN link")
         kw["fd"] = True
+    if args.dut == "host" and args.realtime and args.rt_priority > 0:
+        kw["rt"] = (args.rt_priority, _cpus()[0])
     with launch(link=args.link, law_dir=args.law, config=controller.cfg, **kw) as spec:
         with parse_link(spec, log=args.log, fd=args.fd) as link:
             yield link
+
+
+def _cpus() -> tuple[int | None, int | None]:
+    """(device CPU, loop CPU) for real time: the first and the last we may use, or none on one CPU."""
+    import os
+
+    cpus = sorted(os.sched_getaffinity(0))
+    return (cpus[0], cpus[-1]) if len(cpus) >= 2 else (None, None)
 
 
 def _deadline(args, cfg) -> float | None:
@@ -136,8 +158,12 @@ def run_command(args) -> int:
         raise UserError(f"--steps must be positive, got {args.steps}")
     if args.tolerance is not None and not (math.isfinite(args.tolerance) and args.tolerance >= 0):
         raise UserError(f"--tolerance must be a finite number >= 0, got {args.tolerance}")
+    if args.timeout_ms is None:
+        args.timeout_ms = 250.0 if args.realtime else 1000.0
     if not (math.isfinite(args.timeout_ms) and args.timeout_ms > 0):
         raise UserError(f"--timeout-ms must be positive, got {args.timeout_ms}")
+    if not 0 <= args.rt_priority <= 99:
+        raise UserError(f"--rt-priority must be in 0..99, got {args.rt_priority}")
     if args.max_missed is not None and args.max_missed < 0:
         raise UserError(f"--max-missed must be >= 0, got {args.max_missed}")
     # output paths are checked before the run, not after it
@@ -179,7 +205,8 @@ def _run(args, scenario) -> int:
     opts = RunOptions(steps=args.steps, realtime=args.realtime, reply_timeout=args.timeout_ms / 1e3, max_missed=args.max_missed,
                       deadline=_deadline(args, scenario.config),
                       tolerance=tol, tolerance_source=tsrc, check_cffi=law.claw is not None,
-                      cffi_reason=reason, progress=args.progress, keep_trace=bool(args.plot))
+                      cffi_reason=reason, progress=args.progress,
+                      engine=args.engine, rt_priority=args.rt_priority, rt_cpu=_cpus()[1])
     if args.law is None and args.dut != "reference":
         print(f"hil run: no --law given: Q formats from {law.source}; the device must use the same",
               file=sys.stderr)
@@ -188,21 +215,22 @@ def _run(args, scenario) -> int:
     with open_dut(args, codec, controller) as link:
         runner = Runner(scenario, link, law, opts, label=f"{args.dut} {scenario.name}")
         rep = runner.run()
-    rep["dut"] = args.dut
-    for line in summary_lines(rep):
-        print(line)
+        rep["dut"] = args.dut
+    # the report first: a reader that stops after the first line (| head) still gets the file
     if args.json:
         try:
             Path(args.json).write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
         except OSError as exc:
             raise UserError(f"--json {args.json}: cannot write ({exc.strerror or exc})") from None
+    for line in summary_lines(rep):
+        print(line)
     if args.plot:
         from host.plots import plot_scenario
         from host.sim import simulate
 
         paths = plot_run(runner, args.plot)
-        if runner.loop.done:   # the paper's figures of this closed loop, next to the float run
-            traces = {f"HIL {args.dut}": runner.loop.trace(), "float reference": simulate(scenario)}
+        if runner.done:   # the paper's figures of this closed loop, next to the float run
+            traces = {f"HIL {args.dut}": runner.trace.columns(scenario), "float reference": simulate(scenario)}
             paths += plot_scenario(scenario, traces, Path(args.plot) / f"{args.dut}-{scenario.name}")
         for p in paths:
             print(f"  plot: {p}")

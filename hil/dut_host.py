@@ -34,7 +34,9 @@ class HostDut:
         self.proc: subprocess.Popen | None = None
         self.info: dict = {}
 
-    def start(self, link: str | None = "pty", fd: bool = False) -> dict:
+    def start(self, link: str | None = "pty", fd: bool = False, rt: tuple[int, int | None] | None = None) -> dict:
+        """Start the host port on ``link``; ``rt=(priority, cpu)`` runs it under SCHED_FIFO
+        (pinned to ``cpu`` unless None), as the firmware's control loop on an MCU runs first."""
         if self.proc is not None:
             raise UserError("host DUT already running")
         link = link or "pty"
@@ -55,6 +57,8 @@ class HostDut:
             raise UserError(f"host DUT link {link!r}: CAN FD needs a CAN link (socketcan:IFACE,fd)")
         self.proc = subprocess.Popen([str(self.exe), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, bufsize=1)
+        if rt is not None:
+            self._realtime(*rt)
         line = self._first_line()
         if not line.startswith(want + " "):
             err = self._stop_and_stderr()
@@ -69,6 +73,24 @@ class HostDut:
             is_fd = mode == "fd"
             self.info = {"can": iface, "fd": is_fd, "spec": f"socketcan:{iface}" + (",fd" if is_fd else "")}
         return self.info
+
+    def _realtime(self, priority: int, cpu: int | None) -> None:
+        import sys
+
+        assert self.proc is not None
+        refused = []
+        try:
+            os.sched_setscheduler(self.proc.pid, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError:
+            refused.append(f"SCHED_FIFO {priority}")
+        if cpu is not None:
+            try:
+                os.sched_setaffinity(self.proc.pid, {cpu})
+            except OSError:
+                refused.append(f"CPU {cpu}")
+        if refused:
+            print(f"hil run: warning: real-time set-up of the host DUT refused ({', '.join(refused)})",
+                  file=sys.stderr)
 
     def _first_line(self) -> str:
         assert self.proc is not None and self.proc.stdout is not None
@@ -119,13 +141,16 @@ def _law_dir_or_generate(law_dir, config, tmp: Path) -> Path:
         raise UserError("the firmware DUT needs a generated law: pass --law DIR "
                         "(from `codegen generate --out DIR`)") from None
     out = tmp / "law"
-    generate.generate(config, out) if config is not None else generate.generate(out_dir=out)
+    if config is None:
+        raise UserError("the firmware DUT needs a generated law: pass --law DIR or a configuration")
+    generate.generate(config, out)
     return out
 
 
 @contextlib.contextmanager
-def launch(link: str | None = None, law_dir=None, config=None, fd: bool = False):
+def launch(link: str | None = None, law_dir=None, config=None, fd: bool = False, rt=None):
     """Build the host port for ``law_dir`` and run it; yields a hil link spec.
+    ``rt=(priority, cpu)``: run it under SCHED_FIFO (see HostDut.start).
 
     CAN FD: ``link="socketcan:vcan0,fd"`` or ``fd=True``; the yielded spec ends in ``,fd``."""
     from codegen.firmware import build_hostport
@@ -135,7 +160,7 @@ def launch(link: str | None = None, law_dir=None, config=None, fd: bool = False)
         law = _law_dir_or_generate(law_dir, config, tmp)
         exe = build_hostport(law, tmp / "build")
         with HostDut(exe) as dut:
-            info = dut.start(link or "pty", fd=fd)
+            info = dut.start(link or "pty", fd=fd, rt=rt)
             time.sleep(0.05)  # the boot STATUS is written before the harness opens the pty
             yield info["spec"]
     finally:

@@ -10,6 +10,8 @@ any of them fails the run. Lockstep (as fast as the device answers) or real-time
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import math
 import sys
@@ -18,8 +20,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hil.codec import LAW_INPUTS, Codec, Status, Torque
-from hil.links import Link
+from hil.codec import LAW_INPUTS, Codec, Status
+from hil.links import Link, LinkError
+from hil.trace import Trace
 from host.errors import UserError
 
 #: Fallback when neither a manifest nor codegen.numeric is available; every side must agree on it.
@@ -34,15 +37,17 @@ ABORT_AFTER_SILENT = 20    # consecutive steps without a reply: the device is go
 class RunOptions:
     steps: int | None = None          # None: the whole scenario
     realtime: bool = False
-    reply_timeout: float = 0.25       # s: no TORQUE(seq) within this -> no_reply
-    deadline: float | None = None     # s after the step's start; None = one control period
+    reply_timeout: float = 1.0        # s: no TORQUE(seq) within this -> no_reply
+    deadline: float | None = None     # s after sending; None = one control period (late fails only in real time)
     tolerance: float = DEFAULT_TOLERANCE
     tolerance_source: str = "default"
     check_cffi: bool = True
     cffi_reason: str = ""             # why the bit-exact check is off, when it is
     progress: bool | None = None      # None: when stderr is a terminal
-    keep_trace: bool = False
     max_missed: int | None = None     # real time: more missed periods than this fail the run (None: report only)
+    engine: str = "auto"              # compiled engine: auto (when the link has an fd) | on | off
+    rt_priority: int = 50             # real time with the engine: SCHED_FIFO priority (0: none)
+    rt_cpu: int | None = None         # real time with the engine: pin the loop to this CPU
 
 
 @dataclass
@@ -110,6 +115,13 @@ def load_law(law_dir: str | None, want_cffi: str = "auto", cfg=None) -> tuple[La
     return law, reason
 
 
+# Event kinds, the same codes as hil/engine/engine_api.h (EV_*): both loops record them.
+EV_STATUS, EV_BAD_FRAME, EV_STALE_SEQ, EV_NO_REPLY, EV_OVERRUN, EV_BAD_PACKET = 1, 2, 3, 4, 5, 6
+#: a correct device reports TIMEOUT no earlier than (ticks - 1) periods after the COMMIT it
+#: last saw; this much slack covers the difference between its clock and ours
+CLOCK_SLACK = 0.01
+
+
 @dataclass
 class Stats:
     steps: int = 0
@@ -117,31 +129,40 @@ class Stats:
     no_reply: int = 0
     stale_seq: int = 0
     late: int = 0
-    missed_deadlines: int = 0
+    missed_loop: int = 0              # real time: periods the loop itself could not start
+    missed_device: int = 0            # real time: periods lost waiting for a late reply
     bad_frames: int = 0
+    bad_packets: int = 0
     status_frames: int = 0
     ref_violations: int = 0
     bit_mismatches: int = 0
     bit_checked: int = 0
     fault_steps: int = 0
     faults_seen: dict = field(default_factory=dict)
-    harness_stalls: int = 0           # device TIMEOUTs explained by a gap on our side
+    harness_stalls: int = 0           # device TIMEOUTs that our own pauses can explain
     max_abs_err: float = 0.0
-    sum_abs_err: float = 0.0
+    mean_abs_err: float | None = None
     n_err: int = 0
-    latencies: list = field(default_factory=list)
+    latencies: Any = None             # np.ndarray of the replies' latencies, s
     events: list = field(default_factory=list)
     n_events: int = 0
     aborted: str = ""
 
+    @property
+    def missed_deadlines(self) -> int:
+        return self.missed_loop + self.missed_device
+
 
 class Runner:
-    """One closed-loop run of a scenario against a device behind ``link``."""
+    """One closed-loop run of a scenario against a device under test behind ``link``.
+
+    The loop (compiled engine when the link has a file descriptor, else Python) only runs
+    and records a :class:`hil.trace.Trace`; every check is made afterwards on the whole trace.
+    """
 
     def __init__(self, scenario, link: Link, law: Law, options: RunOptions | None = None,
                  label: str = "run"):
         from host.controller import make_controller
-        from host.sim import ClosedLoop
 
         self.scenario = scenario
         self.cfg = scenario.config
@@ -150,37 +171,153 @@ class Runner:
         self.opt = options or RunOptions()
         self.codec = Codec(law.qformats)
         self.ctl = make_controller(self.cfg, "tss")
-        self.loop = ClosedLoop(scenario, torque_limit=self.cfg.limits.torque)
         self.dt = self.cfg.rate.control_dt
         self.deadline = self.opt.deadline if self.opt.deadline is not None else self.dt
         self.stats = Stats()
         self.label = label
-        self.trace_rows: list[tuple] = []
+        self.trace: Trace | None = None
+        self.rt_granted: list[str] = []
         self._fault_names = {v: k for k, v in self.codec.schema.enums["fault"].items()}
-        self._torque_id = self.codec.ids["TORQUE"]
-        self._status_id = self.codec.ids["STATUS"]
-        self._q_tau = 2.0 ** -law.qformats["tau"]
         self._timeout_code = self.codec.schema.enums["fault"]["TIMEOUT"]
-        self._device_timeout = (law.timeout_ms if law.timeout_ms is not None else self.cfg.limits.timeout_ms) / 1e3
-        self._prev_sent: float | None = None   # when the previous step's frames started to go out
+        timeout_ms = law.timeout_ms if law.timeout_ms is not None else self.cfg.limits.timeout_ms
+        self._device_timeout = timeout_ms / 1e3
+        ticks = math.ceil(timeout_ms * 1e-3 * self.cfg.rate.control_hz - 1e-9)
+        self._timeout_earliest = max(ticks - 1, 0) * self.dt * (1.0 - CLOCK_SLACK)
         self.fd = bool(getattr(link, "fd", False))  # CAN FD link: one STATE_FD frame per step
 
-    # -- events -------------------------------------------------------------------
-    def _event(self, step: int, kind: str, detail: str) -> None:
-        self.stats.n_events += 1
-        if len(self.stats.events) < MAX_EVENTS:
-            self.stats.events.append({"step": step, "kind": kind, "detail": detail})
+    @property
+    def done(self) -> bool:
+        """Every step of the scenario ran (the paper's figures of the run make sense)."""
+        return self.trace is not None and self.trace.steps == self.scenario.n_steps
 
-    def _fault(self, step: int, code: int, where: str) -> None:
-        name = self._fault_names.get(code, f"UNKNOWN_{code}")
-        first = name not in self.stats.faults_seen
-        self.stats.faults_seen[name] = self.stats.faults_seen.get(name, 0) + 1
-        if first:
-            self._event(step, "fault", f"{where} reports fault {name}")
+    # -- running --------------------------------------------------------------------
+    def run(self) -> dict:
+        n = self.scenario.n_steps if self.opt.steps is None else min(self.opt.steps, self.scenario.n_steps)
+        if n <= 0:
+            raise UserError(f"nothing to run: {n} steps")
+        self.trace = tr = Trace.prepare(self.scenario, n)
+        ep = None
+        if self.opt.engine != "off":
+            from hil import engine
 
-    # -- one step -----------------------------------------------------------------
-    def _wait_torque(self, step: int, seq: int, t_sent: float) -> tuple[Torque | None, float]:
-        """Receive until TORQUE(seq) or the reply timeout; everything else is accounted for."""
+            ep = engine.endpoint(self.link)
+            if ep is None and self.opt.engine == "on":
+                raise UserError(f"--engine on: the link {self.link.spec} has no file descriptor for the "
+                                f"compiled engine (python-can virtual bus, in-process reference or a wrapper)")
+        mod = None
+        if ep is not None:
+            from hil import engine
+
+            mod = engine.build(self.cfg, self.scenario.friction, self.law.qformats)
+        # Python's collector must not run inside the loop: a full collection took 37-95 ms here
+        gc.collect()
+        gc.freeze()
+        t_start = time.perf_counter()
+        try:
+            if ep is not None:
+                self._run_engine(tr, ep, mod)
+            else:
+                self._run_python(tr)
+        finally:
+            gc.unfreeze()
+        wall = time.perf_counter() - t_start
+        self._analyse(tr)
+        return self.report(wall)
+
+    def _run_engine(self, tr: Trace, ep, mod) -> None:
+        from hil import engine
+
+        rt = contextlib.nullcontext()
+        if self.opt.realtime and self.opt.rt_priority > 0:
+            rt = engine.Realtime(mod.lib, self.opt.rt_priority, self.opt.rt_cpu)
+        with rt as got:
+            self.rt_granted = list(getattr(got, "granted", []))
+            engine.run_engine(mod, tr, self.link, ep, self.scenario, self.law.qformats,
+                              realtime=self.opt.realtime, reply_timeout=self.opt.reply_timeout,
+                              deadline=self.deadline, abort_after_silent=ABORT_AFTER_SILENT,
+                              log_frames=getattr(self.link, "_logger", None) is not None)
+        tr.engine = "compiled"
+        if tr.frames:
+            for t, can_id, data, rx in tr.frames:
+                self.link._log(can_id, data, t + tr.t0 + (time.time() - time.monotonic()), rx=rx)
+        self.link.tx_frames += tr.counts.get("tx_frames", 0)
+        self.link.rx_frames += tr.counts.get("rx_frames", 0)
+        dec = getattr(self.link, "decoder", None)
+        if dec is not None:       # serial: the engine decoded the packets, not the link
+            dec.stats.packets += tr.counts.get("rx_packets", 0) - tr.counts.get("bad_packets", 0)
+            dec.stats.bad_packets += tr.counts.get("bad_packets", 0)
+
+    def _run_python(self, tr: Trace) -> None:
+        """The same loop in Python, for links without a file descriptor (virtual bus,
+        in-process reference, wrapped links)."""
+        from host.sim import ClosedLoop
+
+        loop = ClosedLoop(self.scenario, torque_limit=self.cfg.limits.torque)
+        codec, link, dt = self.codec, self.link, self.dt
+        bar = _Progress(tr.n, self.label, self.opt.progress)
+        q_tau = 2.0 ** -self.law.qformats["tau"]
+        silent, prev_late = 0, False
+        t0 = anchor = time.perf_counter()
+        tr.t0 = time.monotonic()
+        ev = tr.events
+        for k in range(tr.n):
+            obs = loop.observe()
+            tr.state[k] = loop.state
+            tr.phys[k] = obs.law_inputs()
+            try:
+                raw = codec.quantise_inputs(obs)
+            except UserError:
+                tr.aborted = f"plant state became non-finite at step {k}"
+                break
+            tr.raw[k] = [raw[key] for key in LAW_INPUTS]
+            seq = (k + 1) & 0xFFFF
+            frames = codec.request_frames(raw, seq, cmd=1 if k == 0 else 0, fd=self.fd)
+            sched = time.perf_counter()
+            if self.opt.realtime:
+                sched = anchor + k * dt
+                now = time.perf_counter()
+                if now >= sched + dt:            # this step's whole period is gone: count it once
+                    lost = int((now - sched) // dt)
+                    anchor += lost * dt
+                    sched += lost * dt
+                    if prev_late:
+                        tr.counts["missed_device"] = tr.counts.get("missed_device", 0) + lost
+                    else:
+                        tr.counts["missed_loop"] = tr.counts.get("missed_loop", 0) + lost
+                    ev.append((k, EV_OVERRUN, lost, int(prev_late), now - t0))
+                _sleep_until(sched)
+            t_send = time.perf_counter()
+            tr.t_sched[k], tr.t_send[k] = sched - t0, t_send - t0
+            try:
+                link.send_frames(frames)
+                reply, t_rx = self._wait_torque(k, seq, t_send, t0, ev)
+            except LinkError as exc:
+                tr.aborted = f"link lost ({exc}) at step {k}"
+                tr.steps = k
+                break
+            tau = 0.0                            # no reply: what a device in TIMEOUT would do
+            if reply is None:
+                silent += 1
+                prev_late = True
+                ev.append((k, EV_NO_REPLY, seq, 0, time.perf_counter() - t0))
+            else:
+                silent = 0
+                tr.got[k], tr.t_rx[k] = 1, t_rx - t0
+                tr.tau_raw[k], tr.flags[k], tr.fault[k] = reply.tau, reply.flags, reply.fault
+                prev_late = (t_rx - t_send) > self.deadline
+                tau = reply.tau * q_tau
+            loop.advance(tau)
+            tr.applied[k] = loop._rows[-1][11]
+            tr.steps = k + 1
+            if silent >= ABORT_AFTER_SILENT:
+                tr.aborted = f"device silent for {silent} steps, stopped at step {k}"
+                break
+            bar.update(k + 1, tr)
+        bar.done()
+        tr.events_total = len(ev)
+
+    def _wait_torque(self, step: int, seq: int, t_sent: float, t0: float, ev: list):
+        """Receive until TORQUE(seq) or the reply timeout; everything else becomes an event."""
         until = t_sent + self.opt.reply_timeout
         while True:
             left = until - time.perf_counter()
@@ -193,121 +330,143 @@ class Runner:
             can_id, data = got
             try:
                 msg = self.codec.decode_reply(can_id, data)
-            except UserError as exc:
-                self.stats.bad_frames += 1
-                self._event(step, "bad_frame", f"{exc} (data {data.hex()})")
+            except UserError:
+                ev.append((step, EV_BAD_FRAME, can_id, len(data), t_rx - t0))
                 continue
             if isinstance(msg, Status):
-                self.stats.status_frames += 1
-                # The device cannot have seen the step we are waiting for before we sent it, so
-                # it may rightly time out if the previous step was sent a timeout ago or more:
-                # our own pause, or a delay on the link or the host (judged by the deadline).
-                quiet = t_rx - self._prev_sent if self._prev_sent is not None else 0.0
-                if msg.fault == self._timeout_code and quiet >= 0.9 * self._device_timeout:
-                    self.stats.harness_stalls += 1
-                    self._event(step, "harness_stall", f"device reported TIMEOUT {quiet * 1e3:.1f} ms after our "
-                                                       f"previous step (its timeout: {self._device_timeout * 1e3:.0f} ms)")
-                elif msg.fault:
-                    self._fault(step, msg.fault, f"STATUS ({quiet * 1e3:.1f} ms after our previous step)")
+                ev.append((step, EV_STATUS, msg.fault | (msg.mode << 8), msg.last_seq, t_rx - t0))
                 continue
             if msg.seq != seq:
-                self.stats.stale_seq += 1
-                self._event(step, "stale_seq", f"TORQUE seq {msg.seq}, expected {seq}")
+                ev.append((step, EV_STALE_SEQ, msg.seq, seq, t_rx - t0))
                 continue
             return msg, t_rx
 
-    def _check(self, step: int, raw: dict, reply: Torque) -> tuple[float, float]:
-        """Check (a) float reference and (b) cffi; returns (tau_ref, tau_device) in N*m."""
-        st = self.stats
-        phys = self.codec.dequantise_inputs(raw)
-        tau_ref = float(self.ctl.torque(*(phys[k] for k in LAW_INPUTS)))
-        tau_dev = reply.tau * self._q_tau
-        if self.law.claw is not None and self.opt.check_cffi:
-            exp_tau, exp_flags = self.law.claw.step(raw)
-            st.bit_checked += 1
-            if int(exp_tau) != reply.tau or (int(exp_flags) & 0xFF) != reply.flags:
-                st.bit_mismatches += 1
-                self._event(step, "bit_mismatch",
-                            f"tau raw {reply.tau} flags 0x{reply.flags:02x}, cffi law gives "
-                            f"{int(exp_tau)} flags 0x{int(exp_flags) & 0xFF:02x}")
-        if reply.fault:
-            st.fault_steps += 1
-            self._fault(step, reply.fault, "TORQUE")
-            if reply.tau != 0:
-                st.ref_violations += 1
-                self._event(step, "wrong_torque", f"fault {reply.fault} with tau raw {reply.tau} != 0")
-            return tau_ref, tau_dev
-        err = abs(tau_dev - tau_ref)
-        st.n_err += 1
-        st.sum_abs_err += err
-        if err > st.max_abs_err:
-            st.max_abs_err = err
-        if not err <= self.opt.tolerance:
-            st.ref_violations += 1
-            self._event(step, "wrong_torque", f"tau {tau_dev:.6g} N*m, reference {tau_ref:.6g} N*m "
-                                              f"(|diff| {err:.3g} > {self.opt.tolerance:.3g})")
-        return tau_ref, tau_dev
+    # -- checks, on the whole trace ----------------------------------------------------
+    def _event(self, step: int, kind: str, detail: str) -> None:
+        self.stats.n_events += 1
+        if len(self.stats.events) < MAX_EVENTS:
+            self.stats.events.append({"step": step, "kind": kind, "detail": detail})
 
-    def run(self) -> dict:
-        st, loop, codec, link = self.stats, self.loop, self.codec, self.link
-        n = loop.n_steps if self.opt.steps is None else min(self.opt.steps, loop.n_steps)
-        if n <= 0:
-            raise UserError(f"nothing to run: {n} steps")
-        bar = _Progress(n, self.label, self.opt.progress)
-        silent = 0
-        t_start = time.perf_counter()
-        for k in range(n):
-            obs = loop.observe()
-            raw = codec.quantise_inputs(obs)
-            seq = (k + 1) & 0xFFFF
-            frames = codec.request_frames(raw, seq, cmd=1 if k == 0 else 0,  # first step clears old faults
-                                          fd=self.fd)
-            if self.opt.realtime:
-                sched = t_start + k * self.dt
-                _sleep_until(sched)
-                t0 = time.perf_counter()
-                deadline_at = sched + self.deadline
-            else:
-                t0 = time.perf_counter()
-                deadline_at = t0 + self.deadline
-            link.send_frames(frames)
-            reply, t_rx = self._wait_torque(k, seq, t0)
-            self._prev_sent = t0
-            st.steps += 1
-            if reply is None:
-                st.no_reply += 1
-                silent += 1
-                self._event(k, "no_reply", f"no TORQUE seq {seq} within {self.opt.reply_timeout * 1e3:.0f} ms")
-                if self.opt.realtime:
-                    st.missed_deadlines += 1
-                tau_ref, tau_dev = math.nan, 0.0
-                loop.advance(0.0)   # what a device in TIMEOUT would do
-                if silent >= ABORT_AFTER_SILENT:
-                    st.aborted = f"device silent for {silent} steps, stopped at step {k}"
-                    self._event(k, "abort", st.aborted)
-                    break
-            else:
-                silent = 0
-                st.replies += 1
-                lat = t_rx - t0
-                st.latencies.append(lat)
-                # late: the device took longer than the deadline (its fault);
-                # missed: the loop as a whole overran the period it was scheduled in, which
-                # also counts our own late wake-ups on a busy machine (reported, see max_missed)
-                if lat > self.deadline:
-                    st.late += 1
-                    self._event(k, "late", f"reply after {lat * 1e3:.2f} ms, deadline {self.deadline * 1e3:.2f} ms")
-                if self.opt.realtime and t_rx > deadline_at:
-                    st.missed_deadlines += 1
-                tau_ref, tau_dev = self._check(k, raw, reply)
-                loop.advance(tau_dev)
-            if self.opt.keep_trace:
-                self.trace_rows.append((obs.t, obs.x, obs.theta, tau_dev, tau_ref,
-                                        st.latencies[-1] if reply is not None else math.nan))
-            bar.update(k + 1, st)
-        wall = time.perf_counter() - t_start
-        bar.done()
-        return self.report(wall)
+    def _fault(self, step: int, code: int, where: str) -> None:
+        name = self._fault_names.get(code, f"UNKNOWN_{code}")
+        first = name not in self.stats.faults_seen
+        self.stats.faults_seen[name] = self.stats.faults_seen.get(name, 0) + 1
+        if first:
+            self._event(step, "fault", f"{where} reports fault {name}")
+
+    def _analyse(self, tr: Trace) -> None:
+        import numpy as np
+
+        st, m = self.stats, tr.steps
+        st.steps, st.aborted = m, tr.aborted
+        got = tr.got[:m].astype(bool)
+        st.replies = int(got.sum())
+        st.no_reply = m - st.replies
+        lat = tr.latency()[got]
+        st.latencies = lat
+        st.missed_loop = tr.counts.get("missed_loop", 0)
+        st.missed_device = tr.counts.get("missed_device", 0)
+        late = np.flatnonzero(got & (tr.latency() > self.deadline)) if math.isfinite(self.deadline) else []
+        st.late = len(late)
+        if self.opt.realtime:   # in lockstep latency is measured and reported, never a failure
+            for k in late[:5]:
+                self._event(int(k), "late", f"reply after {(tr.t_rx[k] - tr.t_send[k]) * 1e3:.2f} ms, "
+                                            f"deadline {self.deadline * 1e3:.2f} ms")
+        self._analyse_events(tr)
+        st.bad_packets = tr.counts.get("bad_packets", 0)
+        if tr.engine == "python" and hasattr(self.link, "decoder"):
+            st.bad_packets = self.link.decoder.stats.bad_packets
+        idx = np.flatnonzero(got)
+        raw, tau_raw = tr.raw[idx], tr.tau_raw[idx]
+        flags, fault = tr.flags[idx], tr.fault[idx]
+        # (b) the same C through cffi, fed the same raw inputs: bit for bit
+        if self.law.claw is not None and self.opt.check_cffi and len(idx):
+            exp_tau, exp_flags = self.law.claw.step_batch(raw)
+            bad = (exp_tau != tau_raw) | ((exp_flags & 0xFF).astype(np.uint8) != flags)
+            st.bit_checked = len(idx)
+            st.bit_mismatches = int(bad.sum())
+            for j in np.flatnonzero(bad)[:10]:
+                self._event(int(idx[j]), "bit_mismatch",
+                            f"tau raw {int(tau_raw[j])} flags 0x{int(flags[j]):02x}, cffi law gives "
+                            f"{int(exp_tau[j])} flags 0x{int(exp_flags[j]) & 0xFF:02x}")
+        # faults in TORQUE: zero torque is the only acceptable answer
+        fsteps = np.flatnonzero(fault != 0)
+        st.fault_steps = len(fsteps)
+        for j in fsteps:
+            self._fault(int(idx[j]), int(fault[j]), "TORQUE")
+            if tau_raw[j] != 0:
+                st.ref_violations += 1
+                self._event(int(idx[j]), "wrong_torque", f"fault {int(fault[j])} with tau raw {int(tau_raw[j])} != 0")
+        # (a) the float reference on the dequantised inputs, within the proven bound
+        ok = fault == 0
+        if ok.any():
+            scale = np.array([2.0 ** -self.law.qformats[key] for key in LAW_INPUTS])
+            phys = raw[ok].astype(float) * scale
+            tau_ref = np.asarray(self.ctl.torque(*phys.T), dtype=float)
+            tau_dev = tau_raw[ok].astype(float) * 2.0 ** -self.law.qformats["tau"]
+            err = np.abs(tau_dev - tau_ref)
+            st.n_err = len(err)
+            st.max_abs_err = float(np.nanmax(err)) if np.isfinite(err).any() else math.inf
+            st.mean_abs_err = float(np.mean(err))
+            viol = np.flatnonzero(~(err <= self.opt.tolerance))
+            st.ref_violations += len(viol)
+            for j in viol[:10]:
+                self._event(int(idx[ok][j]), "wrong_torque",
+                            f"tau {tau_dev[j]:.6g} N*m, reference {tau_ref[j]:.6g} N*m "
+                            f"(|diff| {err[j]:.3g} > {self.opt.tolerance:.3g})")
+        for k, _, _, _, _ in [e for e in tr.events if e[1] == EV_NO_REPLY][:5]:
+            self._event(k, "no_reply", f"no TORQUE seq {(k + 1) & 0xFFFF} within {self.opt.reply_timeout * 1e3:.0f} ms")
+        if st.aborted:
+            self._event(m, "abort", st.aborted)
+        st.events.sort(key=lambda e: e["step"])
+
+    def _analyse_events(self, tr: Trace) -> None:
+        """STATUS, bad frames, stale replies and overruns as the loop recorded them."""
+        st = self.stats
+        for step, kind, a, b, t in tr.events:
+            if kind == EV_STATUS:
+                st.status_frames += 1
+                fault = a & 0xFF
+                if fault == self._timeout_code:
+                    excused, detail = self._timeout_excused(tr, step, b, t)
+                    if excused:
+                        st.harness_stalls += 1
+                        self._event(step, "harness_stall", detail)
+                        continue
+                    self._fault(step, fault, f"STATUS ({detail})")
+                elif fault:
+                    self._fault(step, fault, "STATUS")
+            elif kind == EV_BAD_FRAME:
+                st.bad_frames += 1
+                self._event(step, "bad_frame", f"frame id 0x{a:03x} len {b} is no TORQUE/STATUS")
+            elif kind == EV_STALE_SEQ:
+                st.stale_seq += 1
+                self._event(step, "stale_seq", f"TORQUE seq {a}, expected {b}")
+            elif kind == EV_OVERRUN:
+                self._event(step, "missed", f"{a} period(s) lost before this step "
+                                            f"({'waiting for a late reply' if b else 'the loop itself was late'})")
+        if tr.events_total > len(tr.events):
+            self._event(tr.steps, "events", f"{tr.events_total - len(tr.events)} more loop event(s) not kept")
+
+    def _timeout_excused(self, tr: Trace, step: int, last_seq: int, t: float) -> tuple[bool, str]:
+        """Could a correct device have reported this TIMEOUT? (docs/hil.md, "Lockstep")
+
+        The STATUS names the last COMMIT the device saw (last_seq = step j). A correct
+        device reports TIMEOUT no earlier than (ticks - 1) periods after that COMMIT reached
+        it, which was after we sent it (t_send[j]); it reported before we read the STATUS
+        (t) and before it answered step j + 1 (t_rx[j + 1]). So if min(t, t_rx[j+1]) -
+        t_send[j] is shorter than that, the TIMEOUT is the device's error whatever the load;
+        otherwise our own pause may have caused it, and it is excused."""
+        j = step - ((step + 1 - last_seq) & 0xFFFF)
+        if j < 0:
+            return True, f"TIMEOUT about seq {last_seq}, before this run"
+        bound = t
+        if j + 1 < tr.steps and tr.got[j + 1]:
+            bound = min(bound, tr.t_rx[j + 1])
+        gap = bound - tr.t_send[j]
+        detail = (f"device reported TIMEOUT at most {gap * 1e3:.1f} ms after we sent seq {last_seq}; "
+                  f"a correct device needs {self._timeout_earliest * 1e3:.1f} ms")
+        return bool(gap >= self._timeout_earliest), detail
 
     # -- report -------------------------------------------------------------------
     def failures(self) -> list[str]:
@@ -317,11 +476,12 @@ class Runner:
                             (st.bit_mismatches, "bit mismatch(es) against the cffi law"),
                             (st.no_reply, "step(s) without a reply"),
                             (st.stale_seq, "stale/unexpected sequence number(s)"),
-                            (st.late, "late reply(ies)"),
+                            (st.late if self.opt.realtime else 0, "late reply(ies)"),
                             (st.missed_deadlines if self.opt.realtime and self.opt.max_missed is not None
                              and st.missed_deadlines > self.opt.max_missed else 0,
                              f"missed deadline(s) (more than --max-missed {self.opt.max_missed})"),
                             (st.bad_frames, "malformed frame(s)"),
+                            (st.bad_packets, "malformed serial packet(s) from the device"),
                             (st.fault_steps, "step(s) with a device fault")]:
             if count:
                 out.append(f"{count} {what}")
@@ -332,18 +492,26 @@ class Runner:
         return out
 
     def report(self, wall: float) -> dict:
+        import numpy as np
+
         st = self.stats
-        lat = sorted(st.latencies)
+        lat = np.sort(st.latencies) if st.latencies is not None else np.zeros(0)
 
         def pct(p):
-            if not lat:
+            if not len(lat):
                 return None
             i = min(len(lat) - 1, max(0, int(math.ceil(p / 100.0 * len(lat))) - 1))
-            return round(lat[i] * 1e3, 4)
+            return round(float(lat[i]) * 1e3, 4)
 
         fails = self.failures()
         cffi_on = self.law.claw is not None and self.opt.check_cffi
         link_stats = self.link.stats() if hasattr(self.link, "stats") else {}
+        tr = self.trace
+        hist = None
+        if len(lat):
+            edges = [0, 0.05, 0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 1e9]
+            counts, _ = np.histogram(lat * 1e3, bins=edges)
+            hist = {"edges_ms": edges[:-1], "counts": [int(c) for c in counts]}
         return {
             "pass": not fails,
             "failures": fails,
@@ -351,6 +519,8 @@ class Runner:
             "link": self.link.spec,
             "can_fd": self.fd,
             "mode": "realtime" if self.opt.realtime else "lockstep",
+            "engine": tr.engine if tr is not None else None,
+            "realtime_setup": self.rt_granted,
             "control_hz": self.cfg.rate.control_hz,
             "steps": st.steps,
             "replies": st.replies,
@@ -358,18 +528,22 @@ class Runner:
             "qformats_source": self.law.source,
             "reference_check": {
                 "tolerance": self.opt.tolerance, "tolerance_source": self.opt.tolerance_source,
-                "max_abs_err": st.max_abs_err, "mean_abs_err": (st.sum_abs_err / st.n_err) if st.n_err else None,
+                "max_abs_err": st.max_abs_err, "mean_abs_err": st.mean_abs_err,
                 "checked": st.n_err, "violations": st.ref_violations},
             "cffi_check": {"enabled": cffi_on, "reason": "" if cffi_on else (self.opt.cffi_reason or "disabled"),
                            "checked": st.bit_checked, "bit_mismatches": st.bit_mismatches},
             "latency_ms": {"p50": pct(50), "p99": pct(99), "max": pct(100),
-                           "mean": round(sum(lat) / len(lat) * 1e3, 4) if lat else None},
+                           "mean": round(float(lat.mean()) * 1e3, 4) if len(lat) else None},
+            "latency_histogram": hist,
             "deadline_ms": self.deadline * 1e3 if math.isfinite(self.deadline) else None,
             "late_replies": st.late,
+            "late_fails": self.opt.realtime,
             "missed_deadlines": st.missed_deadlines,
+            "missed_periods": {"loop": st.missed_loop, "device": st.missed_device},
             "no_reply": st.no_reply,
             "stale_seq": st.stale_seq,
             "bad_frames": st.bad_frames,
+            "bad_packets": st.bad_packets,
             "status_frames": st.status_frames,
             "fault_steps": st.fault_steps,
             "faults_seen": st.faults_seen,
@@ -387,17 +561,23 @@ def summary_lines(rep: dict) -> list[str]:
     """The human-readable verdict (stdout)."""
     lat = rep["latency_ms"]
     rc, cc = rep["reference_check"], rep["cffi_check"]
+    mp = rep["missed_periods"]
+    timing = (f"  latency ms p50 {lat['p50']} p99 {lat['p99']} max {lat['max']}"
+              + (f"; late {rep['late_replies']} (deadline {rep['deadline_ms'] or float('inf'):.3g} ms), missed periods "
+                 f"{mp['loop']} by the loop + {mp['device']} waiting for the device"
+                 if rep["mode"] == "realtime" else " (lockstep: measured, not judged)"))
     lines = [
-        f"hil run {rep['scenario']} over {rep['link']} ({rep['mode']}, {rep['steps']} steps, "
+        f"hil run {rep['scenario']} over {rep['link']} ({rep['mode']}, {rep['engine']} loop, {rep['steps']} steps, "
         f"{rep['steps_per_s']} steps/s): {'PASS' if rep['pass'] else 'FAIL'}",
         f"  reference: max |dtau| {rc['max_abs_err']:.3g} N*m, mean "
         f"{(rc['mean_abs_err'] or 0):.3g}, tolerance {rc['tolerance']:.3g} ({rc['tolerance_source']}), "
         f"{rc['violations']} violation(s)",
         (f"  cffi law: {cc['checked']} checked, {cc['bit_mismatches']} bit mismatch(es)" if cc["enabled"]
          else f"  cffi law: NOT CHECKED ({cc['reason']})"),
-        f"  latency ms p50 {lat['p50']} p99 {lat['p99']} max {lat['max']}; late {rep['late_replies']}, "
-        f"missed deadlines {rep['missed_deadlines']}, no reply {rep['no_reply']}, stale seq {rep['stale_seq']}, "
-        f"bad frames {rep['bad_frames']}, faults {rep['faults_seen'] or 'none'}",
+        timing,
+        f"  no reply {rep['no_reply']}, stale seq {rep['stale_seq']}, bad frames {rep['bad_frames']}, "
+        f"bad packets {rep['bad_packets']}, faults {rep['faults_seen'] or 'none'}, "
+        f"excused TIMEOUTs (our pauses) {rep['harness_stalls']}",
     ]
     for f in rep["failures"]:
         lines.append(f"  FAIL: {f}")
@@ -409,33 +589,53 @@ def summary_lines(rep: dict) -> list[str]:
 
 
 def plot_run(runner: Runner, out_dir: str | Path) -> list[Path]:
-    """theta, device vs reference torque, |dtau| and latency per step (needs keep_trace)."""
+    """theta, device vs reference torque, |dtau|, latency per step and its histogram."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    rows = np.array(runner.trace_rows, dtype=float).reshape(-1, 6)
+    tr = runner.trace
+    m = tr.steps
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    t = rows[:, 0]
-    fig, ax = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
-    ax[0].plot(t, rows[:, 2])
+    t = np.arange(m) * runner.dt
+    got = tr.got[:m].astype(bool)
+    scale = np.array([2.0 ** -runner.law.qformats[k] for k in LAW_INPUTS])
+    tau_ref = np.full(m, np.nan)
+    if got.any():
+        tau_ref[got] = np.asarray(runner.ctl.torque(*(tr.raw[:m][got].astype(float) * scale).T), dtype=float)
+    tau_dev = np.where(got, tr.tau_raw[:m] * 2.0 ** -runner.law.qformats["tau"], np.nan)
+    lat_ms = tr.latency() * 1e3
+    fig = plt.figure(figsize=(8, 11))
+    gs = fig.add_gridspec(5, 1)
+    ax = [fig.add_subplot(gs[i]) for i in range(4)]
+    for a in ax[1:]:
+        a.sharex(ax[0])
+    ax[0].plot(t, tr.state[:m, 2])
     ax[0].set_ylabel("theta [rad]")
-    ax[1].plot(t, rows[:, 3], label="device")
-    ax[1].plot(t, rows[:, 4], "--", label="float reference")
+    ax[1].plot(t, tau_dev, label="device")
+    ax[1].plot(t, tau_ref, "--", label="float reference")
     ax[1].set_ylabel("tau [N m]")
     ax[1].legend()
-    ax[2].semilogy(t, np.maximum(np.abs(rows[:, 3] - rows[:, 4]), 1e-12))
+    ax[2].semilogy(t, np.maximum(np.abs(tau_dev - tau_ref), 1e-12))
     ax[2].axhline(runner.opt.tolerance, color="r", lw=0.8)
     ax[2].set_ylabel("|dtau| [N m]")
-    ax[3].plot(t, rows[:, 5] * 1e3, ".", ms=2)
-    if math.isfinite(runner.deadline):
+    ax[3].plot(t, lat_ms, ".", ms=2)
+    if math.isfinite(runner.deadline) and runner.opt.realtime:
         ax[3].axhline(runner.deadline * 1e3, color="r", lw=0.8)
     ax[3].set_ylabel("latency [ms]")
     ax[3].set_xlabel("t [s]")
-    fig.suptitle(f"hil run {runner.scenario.name} over {runner.link.spec}")
+    ah = fig.add_subplot(gs[4])
+    ok = lat_ms[np.isfinite(lat_ms)]
+    if len(ok):
+        ah.hist(ok, bins=np.logspace(np.log10(max(ok.min(), 1e-3)), np.log10(max(ok.max(), 2e-3)), 60))
+        ah.set_xscale("log")
+        ah.set_yscale("log")
+    ah.set_xlabel("reply latency [ms]")
+    ah.set_ylabel("steps")
+    fig.suptitle(f"hil run {runner.scenario.name} over {runner.link.spec} ({'real time' if runner.opt.realtime else 'lockstep'})")
     fig.tight_layout()
     p = out / f"hil-run-{runner.scenario.name}.png"
     fig.savefig(p, dpi=110)
@@ -463,7 +663,7 @@ class _Progress:
         self.next_at = self.t0 + 0.2
         self.shown = False
 
-    def update(self, done: int, st: Stats) -> None:
+    def update(self, done: int, tr: Trace) -> None:
         if not self.enabled:
             return
         now = time.perf_counter()
@@ -471,9 +671,8 @@ class _Progress:
             return
         self.next_at = now + 0.2
         rate = done / (now - self.t0)
-        bad = st.ref_violations + st.bit_mismatches + st.no_reply + st.stale_seq + st.late + st.fault_steps
         sys.stderr.write(f"\r{self.label}: {done}/{self.total} steps ({100.0 * done / self.total:5.1f}%), "
-                         f"{rate:,.0f} steps/s, {bad} problem(s)   ")
+                         f"{rate:,.0f} steps/s, {len(tr.events)} event(s)   ")
         sys.stderr.flush()
         self.shown = True
 

@@ -46,7 +46,7 @@ def run_closed_loop(scenario_name, launcher, link, law_dir, steps=None, wrap=Non
         with parse_link(spec) as lk:
             runner = Runner(sc, wrap(lk) if wrap else lk, law, options, label=scenario_name)
             rep = runner.run()
-    return rep, runner.loop.trace()
+    return rep, runner.trace.columns(sc)
 
 
 def assert_all_checks(rep, n_steps):
@@ -181,9 +181,37 @@ def test_missing_law_folder_is_a_one_line_error():
     assert r.returncode == 2 and r.stderr.count("hil: error:") == 1 and "/nonexistent/law" in r.stderr
 
 
-def test_replies_later_than_the_deadline_fail_the_run(law_dir):
-    rep, _ = run_closed_loop("paper-stabilize", dut_host.launch, "pty", law_dir, steps=50, deadline=1e-6)
+def test_replies_later_than_the_deadline_fail_the_run_in_real_time(law_dir):
+    rep, _ = run_closed_loop("paper-stabilize", dut_host.launch, "pty", law_dir, steps=50, deadline=1e-6,
+                             realtime=True)
+    assert rep["engine"] == "compiled"
     assert not rep["pass"] and rep["late_replies"] == 50 and "50 late reply(ies)" in rep["failures"]
+
+
+def test_lockstep_never_fails_on_latency(law_dir):
+    """The same 1 us deadline in lockstep: every reply is late, and that is only reported."""
+    rep, _ = run_closed_loop("paper-stabilize", dut_host.launch, "pty", law_dir, steps=50, deadline=1e-6)
+    assert rep["engine"] == "compiled" and rep["late_replies"] == 50
+    assert_all_checks(rep, 50)
+
+
+def test_pause_inside_the_compiled_loop_is_excused_and_the_run_resumes(law_dir):
+    """A signal interrupts the engine mid-run; its handler pauses 60 ms (longer than the
+    device's 20 ms TIMEOUT); the engine resumes where it stopped. The device rightly reports
+    TIMEOUT; the harness proves the pause was long enough and excuses it."""
+    import signal
+
+    old = signal.signal(signal.SIGALRM, lambda *_: time.sleep(0.06))
+    signal.setitimer(signal.ITIMER_REAL, 0.25, 0.25)   # every 0.25 s, during the run too
+    try:
+        rep, trace = run_closed_loop("paper-stabilize", dut_host.launch, "pty", law_dir)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    assert rep["engine"] == "compiled"
+    assert_all_checks(rep, 10000)
+    assert rep["harness_stalls"] >= 1
+    assert_tracks_reference("paper-stabilize", trace)
 
 
 @pytest.mark.parametrize("argv,message", [

@@ -14,7 +14,9 @@ import uuid
 import pytest
 
 from hil import cmd_run
-from hil.codec import Codec
+import numpy as np
+
+from hil.codec import LAW_INPUTS, Codec
 from hil.links import parse_link
 from hil.links.reference import reference_reply
 from hil.runner import Law, RunOptions, Runner, default_qformats
@@ -118,16 +120,16 @@ def test_correct_device_passes_and_says_cffi_was_not_checked(tmp_path, capsys):
     assert len(lines) == 40 * 6 and lines[4].split()[2].startswith("124#01000100")  # first COMMIT: seq 1, cmd 1
 
 
-@pytest.mark.parametrize("mode, counter", [
-    ("wrong", ("reference_check", "violations")),
-    ("stale", ("stale_seq",)),
-    ("late", ("late_replies",)),
-    ("malformed", ("bad_frames",)),
-    ("fault", ("fault_steps",)),
-    ("false_timeout", ("faults_seen", "TIMEOUT")),
+@pytest.mark.parametrize("mode, counter, extra", [
+    ("wrong", ("reference_check", "violations"), ()),
+    ("stale", ("stale_seq",), ()),
+    ("late", ("late_replies",), ("--realtime",)),     # late replies fail in real time only
+    ("malformed", ("bad_frames",), ()),
+    ("fault", ("fault_steps",), ()),
+    ("false_timeout", ("faults_seen", "TIMEOUT"), ()),
 ])
-def test_misbehaving_device_fails_the_run(tmp_path, mode, counter):
-    rc, rep = run_cli(tmp_path, mode)
+def test_misbehaving_device_fails_the_run(tmp_path, mode, counter, extra):
+    rc, rep = run_cli(tmp_path, mode, *extra)
     assert rc == 1 and not rep["pass"]
     v = rep
     for k in counter:
@@ -136,6 +138,15 @@ def test_misbehaving_device_fails_the_run(tmp_path, mode, counter):
     assert any(e["step"] == BAD_STEP for e in rep["events"]), rep["events"]
     if mode == "fault":
         assert rep["faults_seen"] == {"FALL": 2}  # the TORQUE and the STATUS both report it
+
+
+def test_lockstep_reports_a_late_reply_but_does_not_fail_on_it(tmp_path):
+    """In lockstep the plant waits for the reply, so a slow one changes nothing: measured only."""
+    rc, rep = run_cli(tmp_path, "late")
+    assert rc == 0 and rep["pass"], rep["failures"]
+    assert rep["late_replies"] == 1 and rep["late_fails"] is False
+    assert rep["latency_ms"]["max"] >= 150      # the 0.15 s pause of the fake device is seen
+    assert sum(rep["latency_histogram"]["counts"]) == rep["replies"] == 40
 
 
 def test_silent_device_is_reported_and_the_run_stops(tmp_path):
@@ -156,6 +167,10 @@ def test_bit_exact_check_catches_one_lsb(tmp_path, scenario):
         def step(self, raw):
             t = codec.unpack("TORQUE", reference_reply(codec, ctl, raw, 0)[1])
             return t["tau"], t["flags"]
+
+        def step_batch(self, rows):
+            out = [self.step(dict(zip(LAW_INPUTS, map(int, r)))) for r in rows]
+            return np.array([o[0] for o in out]), np.array([o[1] for o in out])
 
     for mode, mismatches in (("ok", 0), ("lsb", 1)):
         ch = "b" + uuid.uuid4().hex[:8]
