@@ -53,6 +53,10 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="with --realtime: fail when more control periods than this are missed (default: report only)")
     p.add_argument("--timeout-ms", type=float, default=None,
                    help="no reply within this is a missing reply (default 1000 in lockstep, 250 with --realtime)")
+    p.add_argument("--bitrate", type=int, default=None,
+                   help="CAN (nominal) bit rate for the bus-load figures (default 500000); serial: the baud rate")
+    p.add_argument("--data-bitrate", type=int, default=None,
+                   help="CAN FD data-phase bit rate for the bus-load figures (default 2000000)")
     p.add_argument("--engine", choices=("auto", "on", "off"), default="auto",
                    help="compiled loop (auto: when the link has a file descriptor; off: the Python loop)")
     p.add_argument("--rt-priority", type=int, default=50,
@@ -104,6 +108,44 @@ def open_dut(args, codec, controller):
     with launch(link=args.link, law_dir=args.law, config=controller.cfg, **kw) as spec:
         with parse_link(spec, log=args.log, fd=args.fd) as link:
             yield link
+
+
+def bus_load(link, codec, cfg, args) -> dict | None:
+    """Bits per step of the request and reply frames on this link, and the load they make at
+    the control rate (hil/busload.py); None for the in-process reference."""
+    from hil import busload, framing
+    from hil.links.can_link import CanLink
+    from hil.links.serial_link import SerialLink
+
+    raw = dict.fromkeys(codec.qformats, 0)
+    fd = bool(getattr(link, "fd", False))
+    req = codec.request_frames({k: 0 for k in raw}, 1, fd=fd)
+    torque = codec.torque_frame(1, 0)
+    hz = cfg.rate.control_hz
+    if isinstance(link, CanLink):
+        return busload.step_report("can", hz, args.bitrate or 500000,
+                                   (args.data_bitrate or 2000000) if fd else None,
+                                   request=[(len(d), len(d) > 8) for _, d in req], reply=[(len(torque[1]), False)])
+    if isinstance(link, SerialLink):
+        per_packet = framing.CRC_LEN + 2             # COBS code byte + 0x00 delimiter, no 254-byte block here
+        req_bytes = sum(framing.RECORD_HEADER + len(d) for _, d in req) + per_packet
+        rep_bytes = framing.RECORD_HEADER + len(torque[1]) + per_packet
+        rep = busload.step_report("serial", hz, args.bitrate or int(link.ser.baudrate),
+                                  serial_bytes=req_bytes + rep_bytes)
+        rep["pty"] = str(link.url).startswith("/dev/pts/")   # no line: the figure is for a real UART
+        return rep
+    return None
+
+
+def _bus_text(bus: dict) -> str:
+    if bus["kind"] == "serial":
+        return (f"{bus['bytes_per_step']} bytes per step at {bus['baud']} baud (8N1): "
+                f"{bus['load_pct']:.1f} % of the line" + (" (a pty has no line: this is for a real UART)"
+                                                         if bus.get("pty") else ""))
+    rate = f"{bus['bitrate'] / 1e3:g} kbit/s" + (f" / {bus['data_bitrate'] / 1e6:g} Mbit/s data" if bus["data_bitrate"] else "")
+    return (f"{bus['frames_per_step']} frames per step ({'+'.join(map(str, bus['frame_bytes']))} bytes), "
+            f"{bus['bits_per_step_nominal']} bits nominal / {bus['bits_per_step_worst']} worst-case stuffed: "
+            f"{bus['load_pct']:.1f} % / {bus['load_worst_pct']:.1f} % of {rate}")
 
 
 def _cpus() -> tuple[int | None, int | None]:
@@ -162,6 +204,10 @@ def run_command(args) -> int:
         args.timeout_ms = 250.0 if args.realtime else 1000.0
     if not (math.isfinite(args.timeout_ms) and args.timeout_ms > 0):
         raise UserError(f"--timeout-ms must be positive, got {args.timeout_ms}")
+    for name in ("bitrate", "data_bitrate"):
+        v = getattr(args, name)
+        if v is not None and v <= 0:
+            raise UserError(f"--{name.replace('_', '-')} must be a positive integer (bit/s), got {v}")
     if not 0 <= args.rt_priority <= 99:
         raise UserError(f"--rt-priority must be in 0..99, got {args.rt_priority}")
     if args.max_missed is not None and args.max_missed < 0:
@@ -213,9 +259,14 @@ def _run(args, scenario) -> int:
     codec = Codec(law.qformats)
     controller = make_controller(scenario.config, "tss")
     with open_dut(args, codec, controller) as link:
+        bus = bus_load(link, codec, scenario.config, args)
+        if bus and bus["load_worst_pct"] > 100 and not bus.get("pty"):
+            print(f"hil run: warning: {_bus_text(bus)}: more than the bus can carry at this rate; a real "
+                  f"bus needs a higher bit rate or a smaller profile (docs/protocol.md)", file=sys.stderr)
         runner = Runner(scenario, link, law, opts, label=f"{args.dut} {scenario.name}")
         rep = runner.run()
         rep["dut"] = args.dut
+        rep["bus"] = bus
     # the report first: a reader that stops after the first line (| head) still gets the file
     if args.json:
         try:
@@ -224,6 +275,8 @@ def _run(args, scenario) -> int:
             raise UserError(f"--json {args.json}: cannot write ({exc.strerror or exc})") from None
     for line in summary_lines(rep):
         print(line)
+    if rep.get("bus"):
+        print(f"  bus: {_bus_text(rep['bus'])}")
     if args.plot:
         from host.plots import plot_scenario
         from host.sim import simulate

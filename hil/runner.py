@@ -179,6 +179,9 @@ class Runner:
         self.rt_granted: list[str] = []
         self._fault_names = {v: k for k, v in self.codec.schema.enums["fault"].items()}
         self._timeout_code = self.codec.schema.enums["fault"]["TIMEOUT"]
+        self._incomplete_code = self.codec.schema.enums["fault"]["INCOMPLETE"]
+        enum = self.codec.schema.enums["fault"]
+        self._law_ran_codes = [enum[n] for n in ("FALL", "ENVELOPE", "OVERFLOW", "WATCHDOG", "HARDFAULT")]
         timeout_ms = law.timeout_ms if law.timeout_ms is not None else self.cfg.limits.timeout_ms
         self._device_timeout = timeout_ms / 1e3
         ticks = math.ceil(timeout_ms * 1e-3 * self.cfg.rate.control_hz - 1e-9)
@@ -379,10 +382,16 @@ class Runner:
         idx = np.flatnonzero(got)
         raw, tau_raw = tr.raw[idx], tr.tau_raw[idx]
         flags, fault = tr.flags[idx], tr.fault[idx]
-        # (b) the same C through cffi, fed the same raw inputs: bit for bit
+        # (b) the same C through cffi, fed the same raw inputs: bit for bit. A reply with a
+        # fault carries tau = 0 whatever the law says; its flags are the law's when the law
+        # ran (a latched FALL/ENVELOPE/OVERFLOW), and 0 when it did not (INCOMPLETE ...).
         if self.law.claw is not None and self.opt.check_cffi and len(idx):
             exp_tau, exp_flags = self.law.claw.step_batch(raw)
-            bad = (exp_tau != tau_raw) | ((exp_flags & 0xFF).astype(np.uint8) != flags)
+            exp_flags = (exp_flags & 0xFF).astype(np.uint8)
+            ran = (fault == 0) | np.isin(fault, self._law_ran_codes)
+            exp_flags = np.where(ran, exp_flags, 0)
+            exp_tau = np.where(fault == 0, exp_tau, tau_raw)      # faults: tau = 0 checked below
+            bad = (exp_tau != tau_raw) | (exp_flags != flags)
             st.bit_checked = len(idx)
             st.bit_mismatches = int(bad.sum())
             for j in np.flatnonzero(bad)[:10]:
@@ -391,9 +400,16 @@ class Runner:
                             f"{int(exp_tau[j])} flags 0x{int(exp_flags[j]) & 0xFF:02x}")
         # faults in TORQUE: zero torque is the only acceptable answer
         fsteps = np.flatnonzero(fault != 0)
-        st.fault_steps = len(fsteps)
         for j in fsteps:
-            self._fault(int(idx[j]), int(fault[j]), "TORQUE")
+            k = int(idx[j])
+            if self._incomplete_excused(tr, k):
+                st.harness_stalls += 1
+                self._event(k, "harness_stall", f"INCOMPLETE: this step's frames may have reached the device "
+                                                f"over {(tr.t_rx[k] - tr.t_send[k]) * 1e3:.2f} ms (parts "
+                                                f"{self._timeout_earliest * 1e3:.1f} ms old are dropped)")
+                continue
+            st.fault_steps += 1
+            self._fault(k, int(fault[j]), "TORQUE")
             if tau_raw[j] != 0:
                 st.ref_violations += 1
                 self._event(int(idx[j]), "wrong_torque", f"fault {int(fault[j])} with tau raw {int(tau_raw[j])} != 0")
@@ -434,6 +450,9 @@ class Runner:
                         self._event(step, "harness_stall", detail)
                         continue
                     self._fault(step, fault, f"STATUS ({detail})")
+                elif fault == self._incomplete_code and self._incomplete_excused(
+                        tr, step - ((step + 1 - b) & 0xFFFF)):
+                    continue                      # announces the INCOMPLETE step excused above
                 elif fault:
                     self._fault(step, fault, "STATUS")
             elif kind == EV_BAD_FRAME:
@@ -447,6 +466,16 @@ class Runner:
                                             f"({'waiting for a late reply' if b else 'the loop itself was late'})")
         if tr.events_total > len(tr.events):
             self._event(tr.steps, "events", f"{tr.events_total - len(tr.events)} more loop event(s) not kept")
+
+    def _incomplete_excused(self, tr: Trace, k: int) -> bool:
+        """Could a correct device have answered step k INCOMPLETE with all parts sent?
+
+        The firmware drops pending parts as old as its timeout (ticks; the first tick may
+        come at once). That needs this step's frames to reach it over at least (ticks - 1)
+        periods; t_rx - t_send bounds that spread from above, whatever the load. Only then
+        is INCOMPLETE our doing (a pause of ours between two classic CAN frames)."""
+        return (0 <= k < tr.steps and bool(tr.got[k]) and int(tr.fault[k]) == self._incomplete_code
+                and int(tr.tau_raw[k]) == 0 and tr.t_rx[k] - tr.t_send[k] >= self._timeout_earliest)
 
     def _timeout_excused(self, tr: Trace, step: int, last_seq: int, t: float) -> tuple[bool, str]:
         """Could a correct device have reported this TIMEOUT? (docs/hil.md, "Lockstep")

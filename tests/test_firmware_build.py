@@ -206,6 +206,126 @@ def test_host_timeout(host, law_dir):
     assert torque(rd)[2] == FAULT["NONE"]  # self-clearing
 
 
+# ---------------------------------------------------------------- freshness (docs/firmware.md)
+# Each of these computed a torque from old or replayed state before the firmware dropped
+# pending parts on TIMEOUT / bad frames / rejected COMMITs / age, and checked the seq window.
+
+def _theta(law_dir, rad):
+    return int(round(rad * 2 ** law_define(law_dir, "UPRISE_Q_THETA")))
+
+
+def _parts_only(state):
+    return step_records(0, state)[:-1]
+
+
+def _commit(seq, cmd=0):
+    return step_records(seq, ZERO, cmd=cmd, parts=())
+
+
+def _no_torque(rd, seq, within_s=0.3):
+    """No TORQUE(seq) arrives (records are drained for that long)."""
+    seen = []
+    for recs in rd.packets(within_s):
+        seen += recs
+    assert not any(r[0] == ID_TORQUE and unpack_torque(r[1])[0] == seq for r in seen), seen
+    return seen
+
+
+def test_parts_older_than_a_period_never_become_torque(host, law_dir):
+    """Parts with theta = 0.3 rad, no COMMIT, the device times out; a lone COMMIT later must
+    not compute a torque from them."""
+    port, rd = host
+    state = (0, 0, _theta(law_dir, 0.3), 0, 0, 0, 0, 0)
+    port.write(packet(step_records(1, ZERO, cmd=1)))
+    assert torque(rd)[2] == FAULT["NONE"]
+    port.write(packet(_parts_only(state)))
+    status_with(rd, FAULT["TIMEOUT"])
+    time.sleep(0.1)
+    port.write(packet(_commit(2)))
+    assert torque(rd) == (2, 0, FAULT["INCOMPLETE"], 0)
+
+
+def test_parts_age_out_even_without_a_timeout(host, law_dir):
+    """Before any step there is no TIMEOUT to clear them: the parts age out after two ticks."""
+    port, rd = host
+    port.write(packet(_parts_only((0, 0, _theta(law_dir, 0.3), 0, 0, 0, 0, 0))))
+    time.sleep(0.05)
+    port.write(packet(_commit(3, cmd=1)))
+    assert torque(rd) == (3, 0, FAULT["INCOMPLETE"], 0)
+
+
+@pytest.mark.parametrize("later_s", [0.0, 0.1])
+def test_a_rejected_commit_drops_its_parts(host, law_dir, later_s):
+    port, rd = host
+    state = (0, 0, _theta(law_dir, 0.3), 0, 0, 0, 0, 0)
+    port.write(packet(step_records(1, ZERO, cmd=1)))
+    torque(rd)
+    port.write(packet(_parts_only(state) + _commit(2, cmd=2)))     # cmd 2 is no command
+    if later_s:
+        time.sleep(later_s)
+    port.write(packet(_commit(2)))
+    assert torque(rd) == (2, 0, FAULT["INCOMPLETE"], 0)
+
+
+def test_parts_split_around_a_bad_packet_are_dropped(host, law_dir):
+    port, rd = host
+    state = (0, 0, _theta(law_dir, 0.3), 0, 0, 0, 0, 0)
+    port.write(packet(step_records(1, ZERO, cmd=1)))
+    torque(rd)
+    recs = _parts_only(state)
+    port.write(packet(recs[:2]) + packet(recs[:1], corrupt_crc=True) + packet(recs[2:] + _commit(2)))
+    assert torque(rd) == (2, 0, FAULT["INCOMPLETE"], 0)
+
+
+def test_replayed_and_jumping_sequence_numbers_are_ignored(host, law_dir):
+    port, rd = host
+    port.write(packet(step_records(100, ZERO, cmd=1)))             # RESET: resynchronises at 100
+    assert torque(rd)[0:3] == (100, 0, FAULT["NONE"])
+    for seq in (100, 100, 50, 0, 65535, 0, 30000, 99, 117):        # repeats, older, far ahead
+        port.write(packet(step_records(seq, ZERO)))
+    st = status_with(rd, FAULT["SEQUENCE"])
+    assert st[2] == 100                                            # last_seq: nothing accepted
+    _no_torque(rd, 99)
+    port.write(packet(step_records(116, ZERO)))                    # 16 ahead: inside the window
+    assert torque(rd)[0:3] == (116, 0, FAULT["NONE"])
+    port.write(packet(step_records(3, ZERO, cmd=1)))               # RESET may go anywhere
+    assert torque(rd)[0:3] == (3, 0, FAULT["NONE"])
+
+
+def test_host_port_never_blocks_on_a_link_nobody_reads(host_exe):
+    """Flooded with steps while nobody reads its replies, the host port keeps consuming
+    input at full speed (replies that do not fit are dropped and counted) instead of stalling
+    its loop on writes. Compared with the same steps read back one by one, in one run: the
+    old blocking write (up to 100 ms per packet) took ~100x longer."""
+    from hil.dut_host import HostDut
+
+    n = 3000
+    wire = b"".join(packet(step_records(k, ZERO, cmd=1 if k == 1 else 0)) for k in range(1, n + 1))
+    dut = HostDut(host_exe)
+    info = dut.start("pty")
+    port = serial.Serial(info["pty"], timeout=0.01, write_timeout=120)
+    try:
+        rd = PacketReader(port)
+        t0 = time.monotonic()
+        for k in range(1, 201):            # lockstep: one step, its reply, the next
+            port.write(packet(step_records(k, ZERO, cmd=1 if k == 1 else 0)))
+            rd.until(lambda r, k=k: r[0] == ID_TORQUE and unpack_torque(r[1])[0] == k)
+        per_step = (time.monotonic() - t0) / 200
+        t0 = time.monotonic()
+        port.write(packet(step_records(1, ZERO, cmd=1)) + wire)   # nobody reads meanwhile
+        port.flush()
+        flood = (time.monotonic() - t0) / (n + 1)
+    finally:
+        port.close()
+    assert dut.proc is not None
+    dut.proc.send_signal(15)
+    _, err = dut.proc.communicate(timeout=5)
+    dut.proc = None
+    assert flood < 10 * per_step, f"flood {flood * 1e3:.3f} ms/step vs lockstep {per_step * 1e3:.3f} ms/step"
+    dropped = [ln for ln in err.splitlines() if "replies dropped" in ln]
+    assert dropped and int(dropped[0].split(": ")[1].split()[0]) > 0, err
+
+
 def test_host_port_bad_args(host_exe):
     res = subprocess.run([str(host_exe), "--bogus"], capture_output=True, text=True, timeout=5)
     assert res.returncode == 2 and res.stderr.count("\n") == 1 and "usage" in res.stderr

@@ -118,6 +118,10 @@ def test_hil_run_cli_can_fd_with_readable_log(law_dir, tmp_path):
     assert r.returncode == 0, (r.stdout, r.stderr)
     rep = json.loads(js.read_text())
     assert rep["pass"] and rep["can_fd"] and rep["cffi_check"]["checked"] == 200
+    bus = rep["bus"]          # 1 STATE_FD (48 B) + 1 TORQUE (8 B) at 500 kbit/s / 2 Mbit/s
+    assert bus["kind"] == "can_fd" and bus["frame_bytes"] == [48, 8] and bus["data_bitrate"] == 2000000
+    assert 0 < bus["load_pct"] < bus["load_worst_pct"] < 100
+    assert "bus: 2 frames per step" in r.stdout
     text = log.read_text()
     assert " 128##" in text and " 120#" not in text and " 124#" not in text
     msgs = list(can.LogReader(str(log)))
@@ -175,6 +179,30 @@ def test_own_stall_gives_device_timeout_that_is_not_a_failure(law_dir):
     assert all(e["kind"] == "harness_stall" for e in rep["events"])
 
 
+class SplittingLink(StallingLink):
+    """Our side pauses *inside* one step, between its parts and its COMMIT (two packets)."""
+
+    def send_frames(self, frames):
+        self.sends += 1
+        if self.sends != self.at:
+            return self.link.send_frames(frames)
+        self.link.send_frames(frames[:2])
+        time.sleep(self.pause)
+        return self.link.send_frames(frames[2:])
+
+
+def test_own_pause_inside_a_step_gives_incomplete_that_is_not_a_failure(law_dir):
+    """The firmware drops parts as old as its timeout; a 60 ms pause of ours between the
+    parts of step 149 and its COMMIT makes it answer INCOMPLETE (zero torque) after a
+    TIMEOUT, and the runner proves that a correct device had to."""
+    rep, _ = run_closed_loop("paper-stabilize", dut_host.launch, "pty", law_dir, steps=300,
+                             wrap=lambda lk: SplittingLink(lk, 150, 0.06))
+    assert rep["pass"], rep["failures"]
+    assert rep["faults_seen"] == {} and rep["fault_steps"] == 0
+    assert any(e["kind"] == "harness_stall" and e["step"] == 149 and "INCOMPLETE" in e["detail"]
+               for e in rep["events"]), rep["events"]
+
+
 def test_missing_law_folder_is_a_one_line_error():
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "paper-stabilize", "--dut", "host",
                         "--law", "/nonexistent/law"], capture_output=True, text=True, timeout=60)
@@ -225,3 +253,48 @@ def test_missing_link_or_device_is_a_one_line_error(argv, message, law_dir):
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("hil: error:") and message in lines[0], r.stderr
+
+
+def test_compiled_loop_fails_a_device_built_from_another_law(law_dir, tmp_path):
+    """The verdict can fail on the engine path: the device runs a law with other gains."""
+    other = generate(load_config().replace(controller={"k1": 16.0}), tmp_path / "other")
+    sc = load_scenario("paper-stabilize")
+    law, _ = load_law(str(law_dir), "on", sc.config)
+    opts = RunOptions(steps=200, tolerance=law.tolerance, progress=False)
+    with dut_host.launch(link="pty", law_dir=other, config=sc.config) as spec:
+        with parse_link(spec) as lk:
+            rep = Runner(sc, lk, law, opts).run()
+    assert rep["engine"] == "compiled" and not rep["pass"]
+    assert rep["cffi_check"]["bit_mismatches"] > 100 and rep["reference_check"]["violations"] > 100
+
+
+def test_real_time_overrun_is_counted_once_without_catch_up(law_dir):
+    """Pauses of the loop in real time (30 ms, every 0.3 s): each is one event whose lost
+    periods are counted as the loop's own, and the schedule moves on: consecutive periods
+    start exactly one period apart, or (lost + 1) periods after an overrun, never sooner
+    (no burst of catch-up steps)."""
+    import signal
+
+    sc = load_scenario("paper-stabilize")
+    law, _ = load_law(str(law_dir), "on", sc.config)
+    opts = RunOptions(steps=1500, realtime=True, reply_timeout=0.25, tolerance=law.tolerance, progress=False,
+                      rt_priority=0)
+    old = signal.signal(signal.SIGALRM, lambda *_: time.sleep(0.03))
+    try:
+        with dut_host.launch(link="pty", law_dir=law_dir, config=sc.config) as spec:
+            with parse_link(spec) as lk:
+                runner = Runner(sc, lk, law, opts)
+                signal.setitimer(signal.ITIMER_REAL, 0.3, 0.3)
+                rep = runner.run()
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    tr = runner.trace
+    assert rep["engine"] == "compiled" and rep["mode"] == "realtime" and rep["steps"] == 1500
+    overruns = {e[0]: e[2] for e in tr.events if e[1] == 5}
+    assert max(overruns.values()) >= 25 and rep["missed_periods"]["loop"] >= 25, overruns
+    assert rep["missed_deadlines"] == sum(overruns.values())
+    gaps = np.round(np.diff(tr.t_sched[:1500]) / runner.dt, 6)
+    expect = np.array([1 + overruns.get(k, 0) for k in range(1, 1500)], dtype=float)
+    assert np.array_equal(gaps, expect)
+    assert rep["cffi_check"]["bit_mismatches"] == 0 and rep["reference_check"]["violations"] == 0

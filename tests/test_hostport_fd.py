@@ -125,9 +125,10 @@ def dut(exe):
 def test_state_fd_step_is_bit_exact_and_echoes_seq(dut, claw):
     assert dut.info == {"can": "vcan0", "fd": True, "spec": "socketcan:vcan0,fd"}
     names = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
+    # 65535 is a jump: RESET resynchronises there; then 0 is the next seq (wraps, in window)
     for seq, scale in [(1, 1), (2, -1), (65535, 3), (0, 2)]:
         st = tuple(v * scale for v in STATE)
-        dut.send(ID_STATE_FD, state_fd(seq, st, cmd=1 if seq == 1 else 0))
+        dut.send(ID_STATE_FD, state_fd(seq, st, cmd=1 if seq in (1, 65535) else 0))
         (rseq, flags, fault, tau), _ = dut.torque(seq)
         exp_tau, exp_flags = claw.step(dict(zip(names, st)))
         assert (rseq, fault) == (seq, FAULT["NONE"])

@@ -110,11 +110,16 @@ def run_cli(tmp_path, mode, *extra, steps=40):
 
 def test_correct_device_passes_and_says_cffi_was_not_checked(tmp_path, capsys):
     rc, rep = run_cli(tmp_path, "ok", "--log", str(tmp_path / "t.log"))
+    assert rep["engine"] == "python"          # a virtual bus has no file descriptor
+    assert rep["bus"]["kind"] == "can" and rep["bus"]["frame_bytes"] == [8] * 6
+    assert rep["bus"]["load_worst_pct"] == 162.0   # the full-precision classic profile at 500 kbit/s
+    cap = capsys.readouterr()
+    assert "162.0 % of 500 kbit/s" in cap.err and "warning" in cap.err
     assert rc == 0, rep["failures"]
     assert rep["pass"] and rep["steps"] == 40 and rep["replies"] == 40
     assert rep["reference_check"]["max_abs_err"] <= 2.0 ** -rep["qformats"]["tau"]
     assert rep["cffi_check"]["enabled"] is False and rep["cffi_check"]["reason"]
-    assert "cffi law: NOT CHECKED" in capsys.readouterr().out
+    assert "cffi law: NOT CHECKED" in cap.out
     assert rep["latency_ms"]["p50"] is not None
     lines = (tmp_path / "t.log").read_text().splitlines()
     assert len(lines) == 40 * 6 and lines[4].split()[2].startswith("124#01000100")  # first COMMIT: seq 1, cmd 1
@@ -229,6 +234,10 @@ def test_reference_dut_plot(tmp_path):
     (["--tolerance", "-1"], "--tolerance must be a finite number >= 0"),
     (["--timeout-ms", "0"], "--timeout-ms must be positive"),
     (["--max-missed", "-1"], "--max-missed must be >= 0"),
+    (["--bitrate", "0"], "--bitrate must be a positive integer"),
+    (["--data-bitrate", "-5"], "--data-bitrate must be a positive integer"),
+    (["--rt-priority", "100"], "--rt-priority must be in 0..99"),
+    (["--engine", "on"], "--engine on: the link reference has no file descriptor"),
     (["--json", "/tmp"], "--json /tmp: is a directory"),
     (["--json", "/nonexistent-dir/r.json"], "folder /nonexistent-dir does not exist"),
     (["--plot", "/proc/no-such-dir"], "--plot /proc/no-such-dir: cannot create"),
@@ -311,3 +320,54 @@ def test_closed_loop_over_a_serial_pty(tmp_path):
     assert rc == 0, rep["failures"]
     assert rep["replies"] == 200 and rep["link_stats"]["bad_packets"] == 0
     assert rep["link_stats"]["rx_packets"] == 200
+
+
+def _excusal_runner(scenario):
+    from hil.links.reference import ReferenceLink
+    from hil.trace import Trace
+
+    qf = default_qformats(scenario.config)[0]
+    codec = Codec(qf)
+    link = ReferenceLink(codec, make_controller(scenario.config, "tss"))
+    r = Runner(scenario, link, Law(dict(qf)), RunOptions(progress=False))
+    tr = Trace.prepare(scenario, 10)
+    tr.steps = 10
+    tr.got[:] = 1
+    tr.t_send[:] = np.arange(10) * 1e-3
+    tr.t_rx[:] = tr.t_send + 1e-4
+    return r, tr
+
+
+def test_incomplete_is_excused_only_when_the_step_can_have_spread_over_the_timeout(scenario):
+    """The firmware drops parts as old as its timeout (20 ticks), so a correct device answers
+    INCOMPLETE to a step we sent whole only if its frames reached it over 19 periods or more;
+    t_rx - t_send bounds that spread from above."""
+    r, tr = _excusal_runner(scenario)
+    tr.fault[4] = r._incomplete_code
+    assert not r._incomplete_excused(tr, 4)          # answered 0.1 ms after we sent: the device's error
+    tr.t_rx[4] = tr.t_send[4] + 0.018
+    assert not r._incomplete_excused(tr, 4)
+    tr.t_rx[4] = tr.t_send[4] + 0.01885
+    assert r._incomplete_excused(tr, 4)              # 19 periods less 1 % clock slack
+    tr.tau_raw[4] = 5
+    assert not r._incomplete_excused(tr, 4)          # and INCOMPLETE must come with zero torque
+
+
+def test_timeout_is_excused_only_when_a_correct_device_could_have_timed_out(scenario):
+    """TIMEOUT about seq j needs (ticks - 1) periods after we sent j, bounded by when we read
+    the STATUS and by the device's answer to j + 1."""
+    r, tr = _excusal_runner(scenario)
+    need = r._timeout_earliest
+    assert 0.018 < need < 0.019                       # 20 ms timeout, 1 kHz: 19 ticks less 1 %
+    j = 3                                            # STATUS names seq j + 1
+    ok, _ = r._timeout_excused(tr, 5, j + 1, tr.t_send[j] + 0.5 * need)
+    assert not ok                                    # read too early for any correct device
+    tr.t_send[j + 1:] += 0.1                         # we paused 100 ms before step j + 1
+    tr.t_rx[j + 1:] += 0.1
+    ok, _ = r._timeout_excused(tr, 5, j + 1, tr.t_send[j] + 0.05)
+    assert ok
+    tr.t_rx[j + 1] = tr.t_send[j] + 0.5 * need       # ... but it answered j + 1 before it could time out
+    ok, _ = r._timeout_excused(tr, 5, j + 1, tr.t_send[j] + 0.05)
+    assert not ok
+    ok, _ = r._timeout_excused(tr, 0, 40000, 0.0)    # about a step before this run: not ours to judge
+    assert ok

@@ -8,6 +8,17 @@
 #define PART_REF_A    (1u << 3)
 #define PARTS_ALL     (PART_STATE_X | PART_STATE_TH | PART_REF_X | PART_REF_A)
 #define STATUS_PERIOD_TICKS 100u
+/* Freshness (docs/firmware.md, "Freshness"). Pending parts as old as the timeout are
+ * dropped, whether or not a step has run yet (after the first step TIMEOUT drops them at
+ * the same tick). Not one period: ticks can come in bursts (a busy main loop catches up,
+ * the host port's clock jumps in a UML guest), and the five frames of a classic step
+ * already take most of a period on a 1 Mbit/s bus. A step that travels in one frame or
+ * packet (CAN FD, serial) is never older than that frame. */
+#define PARTS_MAX_AGE_TICKS UPRISE_TIMEOUT_TICKS
+/* A COMMIT is fresh when its seq is 1..SEQ_WINDOW ahead of the last one (mod 2^16): up to
+ * 15 lost steps in a row are tolerated; a repeat, an older or a far-jumping seq is a replay
+ * or a foreign sender and is ignored. cmd = RESET (the harness's first step) resynchronises. */
+#define SEQ_WINDOW 16u
 
 typedef struct {
     uprise_law_in_t in;       /* parts received since the last COMMIT */
@@ -16,6 +27,8 @@ typedef struct {
     uint8_t transient;        /* BAD_FRAME / INCOMPLETE / TIMEOUT, or NONE */
     uint8_t reported;         /* fault code last announced by STATUS */
     uint8_t had_step;         /* a valid complete step has run (mode leaves IDLE) */
+    uint8_t seq_valid;        /* last_seq holds a fresh COMMIT's seq (not at boot) */
+    uint32_t parts_age;       /* ticks since the first pending part arrived */
     uint16_t last_seq;
     uint16_t rx_frames;
     uint16_t bad_frames;
@@ -76,6 +89,8 @@ void app_init(uint8_t boot_fault)
     g.transient = UPRISE_FAULT_NONE;
     g.reported = UPRISE_FAULT_NONE;
     g.had_step = 0u;
+    g.seq_valid = 0u;
+    g.parts_age = 0u;
     g.last_seq = 0u;
     g.rx_frames = 0u;
     g.bad_frames = 0u;
@@ -88,9 +103,17 @@ void app_init(uint8_t boot_fault)
     send_status(); /* announce boot (and any reset cause) at once */
 }
 
+/* Pending parts can never make a fresh step any more: forget them. */
+static void drop_parts(void)
+{
+    g.parts = 0u;
+    g.parts_age = 0u;
+}
+
 void app_on_bad_frame(void)
 {
     g.bad_frames++;
+    drop_parts(); /* a step split around a bad frame is not one the sender vouched for */
     /* Garbage after a timeout is still "no COMMIT": TIMEOUT stays the reported cause. */
     if (g.transient != UPRISE_FAULT_TIMEOUT) {
         g.transient = (uint8_t)UPRISE_FAULT_BAD_FRAME;
@@ -106,6 +129,24 @@ static int32_t abs_sat(int32_t v)
     return (v < 0) ? -v : v;
 }
 
+static int seq_fresh(uint16_t seq, uint8_t cmd)
+{
+    if (cmd == UPRISE_CMD_RESET || g.seq_valid == 0u) {
+        return 1;
+    }
+    uint16_t ahead = (uint16_t)(seq - g.last_seq);
+    return ahead >= 1u && ahead <= SEQ_WINDOW;
+}
+
+/* A replayed or out-of-window COMMIT: no step, no reply; fault SEQUENCE until a fresh one. */
+static void reject_seq(void)
+{
+    drop_parts();
+    g.transient = (uint8_t)UPRISE_FAULT_SEQUENCE;
+    g.tau_cmd = 0;
+    status_if_changed();
+}
+
 static void run_step(uint16_t seq, uint8_t cmd)
 {
     uint8_t d[UPRISE_FRAME_LEN];
@@ -113,6 +154,7 @@ static void run_step(uint16_t seq, uint8_t cmd)
     uint8_t flags = 0u;
 
     g.last_seq = seq;
+    g.seq_valid = 1u;
     g.ticks_since_commit = 0u;
     if (g.parts != PARTS_ALL) {
         g.transient = (uint8_t)UPRISE_FAULT_INCOMPLETE;
@@ -134,7 +176,7 @@ static void run_step(uint16_t seq, uint8_t cmd)
             latch((uint8_t)UPRISE_FAULT_OVERFLOW);
         }
     }
-    g.parts = 0u;
+    drop_parts();
     uint8_t fault = app_fault();
     g.tau_cmd = (fault == UPRISE_FAULT_NONE) ? out.tau : 0;
     uprise_pack_torque(d, seq, flags, fault, g.tau_cmd);
@@ -166,10 +208,13 @@ static void on_state_fd(const uint8_t *data, uint8_t len)
         return;
     }
     if (g.parts != 0u) {
-        g.parts = 0u;
-        app_on_bad_frame();
+        app_on_bad_frame(); /* drops them */
     }
     g.rx_frames++;
+    if (seq_fresh(seq, cmd) == 0) {
+        reject_seq();
+        return;
+    }
     g.in = in;
     g.parts = PARTS_ALL;
     run_step(seq, cmd);
@@ -207,10 +252,14 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
         uint8_t cmd = 0u;
         uprise_unpack_commit(data, &seq, &cmd);
         if (cmd != UPRISE_CMD_RUN && cmd != UPRISE_CMD_RESET) {
-            app_on_bad_frame();
+            app_on_bad_frame(); /* drops the parts it would have committed */
             return;
         }
         g.rx_frames++;
+        if (seq_fresh(seq, cmd) == 0) {
+            reject_seq();
+            return;
+        }
         run_step(seq, cmd);
         return;
     }
@@ -221,14 +270,22 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
     g.rx_frames++;
 }
 
+
 void app_on_tick(void)
 {
+    if (g.parts != 0u) { /* parts_age counts ticks since the first pending part arrived */
+        g.parts_age++;
+        if (g.parts_age >= PARTS_MAX_AGE_TICKS) {
+            drop_parts(); /* too old to be completed into a fresh step */
+        }
+    }
     if (g.had_step != 0u && g.ticks_since_commit < UPRISE_TIMEOUT_TICKS) {
         g.ticks_since_commit++;
         if (g.ticks_since_commit >= UPRISE_TIMEOUT_TICKS) {
             /* No COMMIT in time: the drive gets zero torque now (app_torque_command()). */
             g.transient = (uint8_t)UPRISE_FAULT_TIMEOUT;
             g.tau_cmd = 0;
+            drop_parts();
         }
     }
     g.status_ticks++;

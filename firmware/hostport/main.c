@@ -57,23 +57,49 @@ static void on_signal(int sig)
     g_stop = 1;
 }
 
-/* Non-blocking write of a whole packet; a full buffer (nobody reading the pty) drops the
- * packet rather than stalling the control loop. */
+/* Serial replies go through a transmit queue that the main loop drains when the link can
+ * take bytes (POLLOUT): a write never waits. A packet that does not fit in the queue whole
+ * (nobody reading the pty) is dropped and counted, like a UART driver whose DMA buffer is
+ * full; packets that fit are never cut, so the stream stays decodable. */
+#define TXQ_SIZE 4096u
+static uint8_t g_txq[TXQ_SIZE];
+static size_t g_txq_head = 0u; /* next byte to write */
+static size_t g_txq_len = 0u;  /* bytes queued */
+
+static void txq_drain(void)
+{
+    while (g_txq_len > 0u) { /* bounded: every pass writes or returns */
+        size_t chunk = TXQ_SIZE - g_txq_head;
+        if (chunk > g_txq_len) {
+            chunk = g_txq_len;
+        }
+        ssize_t n = write(g_fd, g_txq + g_txq_head, chunk);
+        if (n <= 0) {
+            return; /* EAGAIN (full), EINTR or an error: try again on the next POLLOUT */
+        }
+        g_txq_head = (g_txq_head + (size_t)n) % TXQ_SIZE;
+        g_txq_len -= (size_t)n;
+    }
+    g_txq_head = 0u;
+}
+
 static void link_write(const uint8_t *buf, size_t len)
 {
-    size_t done = 0u;
-    for (int tries = 0; tries < 100 && done < len; tries++) {
-        ssize_t n = write(g_fd, buf + done, len - done);
-        if (n > 0) {
-            done += (size_t)n;
-        } else if (n < 0 && errno != EAGAIN && errno != EINTR) {
-            break;
-        } else {
-            struct pollfd p = {g_fd, POLLOUT, 0};
-            (void)poll(&p, 1, 1);
-        }
+    if (len > TXQ_SIZE - g_txq_len) {
+        g_tx_dropped++;
+        return;
     }
-    if (done < len) {
+    for (size_t i = 0u; i < len; i++) {
+        g_txq[(g_txq_head + g_txq_len + i) % TXQ_SIZE] = buf[i];
+    }
+    g_txq_len += len;
+    txq_drain();
+}
+
+/* A CAN frame is written whole or not at all; a full socket queue drops it (counted). */
+static void can_write(const struct can_frame *f)
+{
+    if (write(g_fd, f, sizeof *f) != (ssize_t)sizeof *f) {
         g_tx_dropped++;
     }
 }
@@ -88,7 +114,7 @@ void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
         f.can_id = id & CAN_SFF_MASK;
         f.can_dlc = len;
         memcpy(f.data, data, len);
-        link_write((const uint8_t *)&f, sizeof f);
+        can_write(&f);
     } else if (g_kind == LINK_SERIAL) {
         (void)serlink_queue(&g_ser, (uint16_t)id, data, len);
     }
@@ -297,7 +323,8 @@ int main(int argc, char **argv)
             wait_ns = 0;
         }
         struct timespec to = {(time_t)(wait_ns / 1000000000), (long)(wait_ns % 1000000000)};
-        struct pollfd p[1] = {{g_fd, POLLIN, 0}};
+        short want = (short)(POLLIN | (g_txq_len > 0u ? POLLOUT : 0));
+        struct pollfd p[1] = {{g_fd, want, 0}};
         int r = ppoll(p, 1, &to, NULL);
         if (r < 0) {
             if (errno == EINTR) {
@@ -306,6 +333,9 @@ int main(int argc, char **argv)
             die("poll", strerror(errno));
         }
         run_due_tick(&next_tick, period_ns);
+        if ((p[0].revents & POLLOUT) != 0) {
+            txq_drain();
+        }
         if ((p[0].revents & POLLIN) != 0) {
             handle_rx();
         } else if ((p[0].revents & (POLLERR | POLLNVAL)) != 0) {
@@ -315,7 +345,7 @@ int main(int argc, char **argv)
         }
     }
     if (g_tx_dropped != 0u) {
-        fprintf(stderr, PROG ": %lu packets dropped (link not read)\n", g_tx_dropped);
+        fprintf(stderr, PROG ": %lu replies dropped (link not read)\n", g_tx_dropped);
     }
     close(g_fd);
     return 0;

@@ -14,7 +14,9 @@ import importlib.util
 import math
 import os
 import shutil
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -198,12 +200,33 @@ def run_engine(lib, trace, link, kind_fd, scenario, qformats, *, realtime: bool,
         cap = n * 8 + 1024
         frames = ffi.new("eng_frame_t[]", cap)
         r.frames, r.frames_cap = frames, cap
+    # Python's signal handlers run only between bytecodes: the engine returns ENG_EINTR when
+    # a signal interrupts a sleep or a wait, or when Python's wake-up fd says one came while
+    # it was computing. The handler runs as the call returns (SIGINT and SIGTERM raise and
+    # end the run); after any other signal the engine resumes exactly where it stopped.
+    rd = wr = -1
+    old_wake = None
+    if threading.current_thread() is threading.main_thread():
+        rd, wr = os.pipe()
+        os.set_blocking(rd, False)
+        os.set_blocking(wr, False)
+        old_wake = signal.set_wakeup_fd(wr, warn_on_full_buffer=False)
+    r.wake_fd = rd
     rc = C.ENG_EINTR
-    while rc == C.ENG_EINTR:
-        rc = C.eng_run(r)
-        # ENG_EINTR: a signal interrupted a sleep or a wait. Its Python handler runs as this
-        # call returns (SIGINT and SIGTERM raise and end the run); after any other signal the
-        # engine resumes exactly where it stopped.
+    try:
+        while rc == C.ENG_EINTR:
+            rc = C.eng_run(r)
+            if rd >= 0:
+                try:
+                    while os.read(rd, 512):
+                        pass
+                except BlockingIOError:
+                    pass
+    finally:
+        if rd >= 0:
+            signal.set_wakeup_fd(old_wake)
+            os.close(rd)
+            os.close(wr)
     trace.steps = int(r.k)
     trace.events = [(int(e.step), int(e.kind), int(e.a), int(e.b), float(e.t))
                     for e in events[0:min(int(r.events_n), EVENTS_CAP)]]

@@ -303,8 +303,8 @@ static int wait_reply(eng_run_t *r, double until)
             return 0;
         }
         struct timespec to = {(time_t)left, (long)((left - (double)(time_t)left) * 1e9)};
-        struct pollfd pf = {r->fd, POLLIN, 0};
-        int n = ppoll(&pf, 1, &to, NULL);
+        struct pollfd pf[2] = {{r->fd, POLLIN, 0}, {r->wake_fd, POLLIN, 0}};
+        int n = ppoll(pf, r->wake_fd >= 0 ? 2 : 1, &to, NULL);
         if (n < 0) {
             if (errno == EINTR) {
                 return -2;
@@ -312,7 +312,10 @@ static int wait_reply(eng_run_t *r, double until)
             r->abort_errno = errno;
             return -1;
         }
-        if (n > 0 && (pf.revents & POLLIN) == 0 && (pf.revents & (POLLHUP | POLLERR | POLLNVAL)) != 0) {
+        if (r->wake_fd >= 0 && (pf[1].revents & POLLIN) != 0) {
+            return -2; /* a signal came while we were not in a system call: handle it now */
+        }
+        if (n > 0 && (pf[0].revents & POLLIN) == 0 && (pf[0].revents & (POLLHUP | POLLERR | POLLNVAL)) != 0) {
             r->abort_errno = EPIPE;
             return -1; /* the device end closed (a pty whose master is gone) */
         }

@@ -41,6 +41,7 @@ typedef struct {
 typedef struct {
     /* -- set by the caller -------------------------------------------------------- */
     int fd;                /* the link's file descriptor */
+    int wake_fd;           /* readable when a signal arrived (Python's set_wakeup_fd), -1: none */
     int link;              /* ENG_LINK_* */
     int realtime;          /* 0 = lockstep (as fast as the device answers) */
     int64_t n_steps;
