@@ -17,7 +17,7 @@ from pathlib import Path
 
 from host.errors import UserError
 
-FIRMWARE_DIR = Path(__file__).resolve().parent.parent / "firmware"
+from codegen.paths import FIRMWARE_DIR  # noqa: E402 -- checkout or installed wheel
 LAW_FILES = ("uprise_law.h", "uprise_law.c", "uprise_proto.h")
 
 WARN = ["-std=c99", "-Wall", "-Wextra", "-Wconversion", "-Werror"]

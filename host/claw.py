@@ -32,7 +32,7 @@ import numpy as np
 from host.errors import UserError
 
 ROOT = Path(__file__).resolve().parent.parent
-BUILD_DIR = Path(os.environ.get("UPRISE_BUILD_DIR", ROOT / "build"))
+from codegen.paths import BUILD_DIR  # noqa: E402 -- checkout build/ or the user's cache
 ORDER = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
 FLAG_SATURATED, FLAG_ENVELOPE, FLAG_REJECTED, FLAG_OVERFLOW = 1, 2, 4, 8
 INT32_MAX = (1 << 31) - 1

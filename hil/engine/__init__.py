@@ -23,9 +23,10 @@ import numpy as np
 
 from host.errors import UserError
 
+from codegen.paths import BUILD_DIR, FIRMWARE_DIR
+
 HERE = Path(__file__).resolve().parent
-FIRMWARE_COMMON = HERE.parent.parent / "firmware" / "common"
-BUILD_DIR = Path(os.environ.get("UPRISE_BUILD_DIR", HERE.parent.parent / "build"))
+FIRMWARE_COMMON = FIRMWARE_DIR / "common"
 CFLAGS = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", "-fno-fast-math"]
 SOURCES = [HERE / "engine.c", FIRMWARE_COMMON / "serlink.c", FIRMWARE_COMMON / "cobs.c",
            FIRMWARE_COMMON / "crc16.c"]
