@@ -140,7 +140,21 @@ def render(cfg, arith: str = "fixed", rounding: str = "nearest") -> tuple[Design
              "uprise_law.c": env.get_template("uprise_law.c.j2").render(**ctx)}
     if arith == "fixed":
         files["uprise_fix.h"] = env.get_template("uprise_fix.h.j2").render(**ctx)
+    files.update(build_files(cfg, [n for n in files if n.endswith(".h")]))
     return d, files
+
+
+def build_files(cfg, headers: list[str]) -> dict[str, str]:
+    """CMakeLists.txt, a CMake toolchain file for arm-none-eabi and a plain Makefile, so the
+    generated folder builds on its own (docs/integration.md)."""
+    from codegen.firmware import M3, M4F, WARN
+
+    ctx = {"config_digest": cfg.digest(), "sources": ["uprise_law.c"], "headers": headers,
+           "warnings": [w for w in WARN if not w.startswith("-std")],
+           "cpus": {"cortex-m3": M3, "cortex-m4": M4F}}
+    env = _env()
+    return {name: env.get_template(name + ".j2").render(**ctx)
+            for name in ("CMakeLists.txt", "arm-none-eabi.cmake", "Makefile")}
 
 
 def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> dict:
