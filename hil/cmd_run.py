@@ -237,7 +237,13 @@ def _run(args, scenario) -> int:
     want = args.cffi
     if args.dut == "reference" and want == "auto":
         want = "off"
-    law, reason = load_law(args.law, want, scenario.config)
+    accept = ()
+    if args.dut == "qemu":          # its image may be built with the longer QEMU TIMEOUT (hil/dut_qemu.py)
+        from hil.dut_qemu import QEMU_TIMEOUT_MS
+
+        if scenario.config.limits.timeout_ms < QEMU_TIMEOUT_MS:
+            accept = (scenario.config.replace(limits={"timeout_ms": QEMU_TIMEOUT_MS}).digest(),)
+    law, reason = load_law(args.law, want, scenario.config, also_accept=accept)
     if args.dut == "reference" and args.cffi == "auto":
         reason = "reference DUT is the float controller, not the C law"
     if args.tolerance is not None:

@@ -69,11 +69,13 @@ def default_qformats(cfg) -> tuple[dict[str, int], str]:
     return dict(wire_formats(cfg)), "codegen.numeric.wire_formats(config)"
 
 
-def load_law(law_dir: str | None, want_cffi: str = "auto", cfg=None) -> tuple[Law, str]:
+def load_law(law_dir: str | None, want_cffi: str = "auto", cfg=None, also_accept=()) -> tuple[Law, str]:
     """Q formats and error bound from ``law_dir/manifest.json``, and the cffi build if asked.
 
-    Without ``law_dir`` the formats are those codegen derives from ``cfg``. Returns (law,
-    reason the cffi check is off or "").
+    Without ``law_dir`` the formats are those codegen derives from ``cfg``. A law generated
+    from another configuration than ``cfg`` (or one of the digests in ``also_accept``) is
+    refused: its torques would only show up as "wrong". Returns (law, reason the cffi check
+    is off or "").
     """
     if law_dir is None:
         if want_cffi == "on":
@@ -93,6 +95,11 @@ def load_law(law_dir: str | None, want_cffi: str = "auto", cfg=None) -> tuple[La
     q = manifest.get("qformats")
     if not isinstance(q, dict):
         raise UserError(f"{mpath}: no 'qformats' dict")
+    have = manifest.get("config_sha256")
+    if cfg is not None and have is not None and have not in (cfg.digest(), *also_accept):
+        raise UserError(f"--law {law_dir}: generated from configuration {str(have)[:16]}..., but the scenario runs "
+                        f"{cfg.digest()[:16]}... ({getattr(cfg, 'source', '') or 'built-in'}); regenerate the law "
+                        f"from that configuration (codegen generate --config ...)")
     # codegen's proven worst case of |tau_C - tau_float64| over the envelope (docs/fixed-point.md)
     bound = manifest.get("error_bound_tau")
     law = Law(qformats={k: int(v) for k, v in q.items()},

@@ -298,3 +298,14 @@ def test_real_time_overrun_is_counted_once_without_catch_up(law_dir):
     expect = np.array([1 + overruns.get(k, 0) for k in range(1, 1500)], dtype=float)
     assert np.array_equal(gaps, expect)
     assert rep["cffi_check"]["bit_mismatches"] == 0 and rep["reference_check"]["violations"] == 0
+
+
+def test_law_from_another_configuration_is_refused_before_the_run(tmp_path):
+    other = generate(load_config().replace(controller={"k1": 16.0}), tmp_path / "other")
+    want = load_config().digest()[:16]
+    have = __import__("json").loads((other / "manifest.json").read_text())["config_sha256"][:16]
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "paper-stabilize", "--dut", "host", "--steps", "5",
+                        "--law", str(other)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and want in lines[0] and have in lines[0] and want != have, r.stderr

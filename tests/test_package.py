@@ -20,10 +20,15 @@ ROOT = Path(__file__).resolve().parent.parent
 
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
+    import shutil
+
     tmp = tmp_path_factory.mktemp("pkg")
+    src = tmp / "src"                     # a copy: building writes build/ and *.egg-info into the tree
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", ".venv", "build", "out", "__pycache__",
+                                                             "*.egg-info", ".pytest_cache", ".hypothesis"))
     wheels = tmp / "wheels"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                    "-w", str(wheels), str(ROOT)], check=True, capture_output=True, text=True, cwd=tmp)
+                    "-w", str(wheels), str(src)], check=True, capture_output=True, text=True, cwd=tmp)
     whl = next(wheels.glob("uprise-*.whl"))
     venv = tmp / "v"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
