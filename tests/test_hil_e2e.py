@@ -36,10 +36,10 @@ def _has_vcan0() -> bool:
         return False
 
 
-def run_closed_loop(scenario_name, launcher, link, law_dir, steps=None, wrap=None, **opts):
+def run_closed_loop(scenario_name, launcher, link, law_dir, steps=None, wrap=None, accept=(), **opts):
     """The runner against a launched device; returns (report, closed-loop trace)."""
     sc = load_scenario(scenario_name)
-    law, _ = load_law(str(law_dir), "on", sc.config)
+    law, _ = load_law(str(law_dir), "on", sc.config, also_accept=accept)
     options = RunOptions(steps=steps, reply_timeout=1.0, tolerance=law.tolerance, check_cffi=True,
                          progress=False, deadline=opts.pop("deadline", float("inf")), **opts)
     with launcher(link=link, law_dir=law_dir, config=sc.config) as spec:
@@ -143,7 +143,7 @@ def test_stm32_image_in_qemu_over_serial(tmp_path):
     # the image for the emulator gets a longer TIMEOUT (see hil/dut_qemu.py), the law is the same
     cfg = load_config().replace(limits={"timeout_ms": dut_qemu.QEMU_TIMEOUT_MS})
     qemu_law = generate(cfg, tmp_path / "law-qemu")
-    rep, tr = run_closed_loop("paper-stabilize", dut_qemu.launch, None, qemu_law)
+    rep, tr = run_closed_loop("paper-stabilize", dut_qemu.launch, None, qemu_law, accept=(cfg.digest(),))
     assert_all_checks(rep, 10_000)
     assert_tracks_reference("paper-stabilize", tr)
     print(f"\npaper-stabilize in QEMU netduinoplus2: {rep['steps_per_s']:.0f} steps/s, "
