@@ -10,6 +10,7 @@ import shutil
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -309,3 +310,20 @@ def test_law_from_another_configuration_is_refused_before_the_run(tmp_path):
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and want in lines[0] and have in lines[0] and want != have, r.stderr
+
+
+def test_a_plant_that_falls_ends_the_compiled_run_as_a_failed_check(law_dir, tmp_path):
+    """A 50 N m pulse throws the robot over: the device latches ENVELOPE or FALL (zero torque), the plant
+    reaches |theta + phi| = pi/2 where the model ends, and the engine stops there."""
+    import json
+
+    src = (Path(__file__).resolve().parent.parent / "host" / "scenarios" / "paper-stabilize.toml").read_text()
+    sc = tmp_path / "throw.toml"
+    sc.write_text(src.replace("torque = 2.0", "torque = 50.0"))
+    out = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", str(sc), "--dut", "host", "--law", str(law_dir),
+                        "--json", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    rep = json.loads(out.read_text())
+    assert rep["engine"] == "compiled" and "plant fell" in rep["aborted"]
+    assert set(rep["faults_seen"]) & {"FALL", "ENVELOPE"} and rep["steps"] < 10000

@@ -35,7 +35,7 @@ EVENTS_CAP = 4096
 RT_PRIORITY = 50
 
 ABORT_REASONS = {1: "device silent", 2: "link lost", 3: "bad engine arguments (a harness bug)",
-                 4: "plant state became non-finite"}
+                 4: "plant diverged (non-finite state)", 5: "plant fell (|theta + phi| reached pi/2)"}
 
 
 def _cdef() -> str:

@@ -460,6 +460,17 @@ int eng_run(eng_run_t *r)
         }
         r->tr_applied[k] = tau;
         eng_plant_step(s, tau, &r->dist[k * r->substeps], r->substeps, r->h, r->ends, r->slopes, r->n_seg);
+        /* host.sim.domain_check: the model ends where the robot lies on the slope */
+        if (!(isfinite(s[0]) && isfinite(s[1]) && isfinite(s[2]) && isfinite(s[3]))) {
+            r->k++;
+            r->abort_code = ENG_ABORT_NAN;
+            return ENG_ABORT;
+        }
+        if (fabs(s[2] + plant_phi(s[0], r->ends, r->slopes, r->n_seg)) >= M_PI / 2) {
+            r->k++;
+            r->abort_code = ENG_ABORT_FELL;
+            return ENG_ABORT;
+        }
         if (r->silent >= r->abort_after_silent) {
             r->k++;
             r->abort_code = ENG_ABORT_SILENT;

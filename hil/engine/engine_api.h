@@ -12,7 +12,8 @@
 #define ENG_ABORT_SILENT 1     /* abort_after_silent steps in a row without a reply */
 #define ENG_ABORT_LINK_LOST 2  /* EOF, hang-up or an I/O error on the link */
 #define ENG_ABORT_BAD_ARGS 3   /* a field of eng_run_t is out of range (a harness bug) */
-#define ENG_ABORT_NAN 4        /* the plant state became non-finite */
+#define ENG_ABORT_NAN 4        /* the plant state became non-finite (diverged) */
+#define ENG_ABORT_FELL 5       /* |theta + phi| reached pi/2: the robot lies on the slope */
 
 #define EV_STATUS 1        /* STATUS frame: a = fault | mode << 8, b = last_seq; t = receive time */
 #define EV_BAD_FRAME 2     /* unknown id or wrong length: a = id, b = len */
