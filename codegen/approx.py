@@ -131,8 +131,7 @@ class PowSpec:
     coef: list[list[int]] = field(default_factory=list)   # [segment][power] raw, Q q_c
     p_min: int = 0
     p_max: int = 0
-    tmant: list[int] = field(default_factory=list)         # Q30 mantissas of 2^((p-q_in) gamma)
-    tshift: list[int] = field(default_factory=list)
+    tmant: list[int] = field(default_factory=list)         # 2^((p-q_in) gamma) in Q(q_out + 32 - q_c)
     approx_err: float = 0.0        # max abs error of the integer model vs float64 (dense)
     rel_err: float = 0.0
     zero_is_zero: bool = True      # gamma > 0: 0^gamma = 0
@@ -161,10 +160,8 @@ class PowSpec:
             y = coef[seg, k] + _horner_shift(z * y, 30 + self.z_shift)
         pc = np.clip(p, self.p_min, self.p_max) - self.p_min
         tm = np.array(self.tmant, dtype=np.int64)[pc]
-        ts = np.array(self.tshift, dtype=np.int64)[pc]
-        prod = y * tm
-        res = (prod + (np.int64(1) << (ts - 1))) >> ts
-        out[nz] = res
+        out[nz] = (y * tm) >> 32            # the high word of smull: no variable 64-bit shift
+        return out
         return out
 
 
@@ -173,10 +170,9 @@ def design_pow(name: str, gamma: float, gamma_text: str, q_in: int, raw_min: int
     """|u|^gamma for raw u in [raw_min, raw_max] (Q q_in), 0 for u = 0 when gamma > 0."""
     assert raw_min >= 1 and raw_max >= raw_min
     fmax = max((raw_min / 2.0 ** q_in) ** gamma, (raw_max / 2.0 ** q_in) ** gamma)
-    q_out = fit_q(fmax * (1 + 1e-6), cap=60)
     best = None
-    for degree in range(2, 8):
-        for seg_bits in range(0, 6):
+    for degree in range(1, 8):
+        for seg_bits in range(0, 7):
             n = 1 << seg_bits
             errs = []
             for i in range(n):
@@ -201,21 +197,13 @@ def design_pow(name: str, gamma: float, gamma_text: str, q_in: int, raw_min: int
     coef[0][0] = 1 << q_c       # (1 + 0)^gamma = 1 exactly: powers of two are exact
     p_min = raw_min.bit_length() - 1
     p_max = raw_max.bit_length() - 1
-    tmant, tshift = [], []
-    for p in range(p_min, p_max + 1):
-        e = (p - q_in) * gamma
-        k = math.floor(e)
-        t = 2.0 ** (e - k)
-        tm = int(round(t * 2.0 ** 30))
-        if tm >= 1 << 31:
-            tm, k = tm >> 1, k + 1
-        sh = q_c + 30 - q_out - k
-        if sh < 1:
-            raise ValueError(f"{name}: output format Q{q_out} too fine at exponent {p}")
-        tmant.append(tm)
-        tshift.append(min(sh, 63))
+    # result = (mantissa(Q q_c) * T[p]) >> 32 with T[p] = 2^((p - q_in) gamma) in Q(q_out + 32 - q_c):
+    # one smull high word. q_out is the finest format whose largest table entry fits int32.
+    tmax = max(2.0 ** ((p - q_in) * gamma) for p in (p_min, p_max))
+    q_out = min(fit_q(fmax * (1 + 1e-6), cap=60), math.floor(math.log2((INT32_MAX - MARGIN) / tmax)) - 32 + q_c)
+    tmant = [int(round(2.0 ** ((p - q_in) * gamma) * 2.0 ** (q_out + 32 - q_c))) for p in range(p_min, p_max + 1)]
     spec = PowSpec(name, gamma, gamma_text, q_in, raw_min, raw_max, q_out, seg_bits, degree, q_c,
-                   coef, p_min, p_max, tmant, tshift, zero_is_zero=gamma > 0)
+                   coef, p_min, p_max, tmant, zero_is_zero=gamma > 0)
     # Dense sweep: every exponent, 4096 mantissas each + both ends of the range.
     us = []
     for p in range(p_min, p_max + 1):
@@ -273,7 +261,7 @@ class TanhSpec:
 
 def design_tanh(q_in: int, in_max: float, target: float = 2.0 ** -20, max_seg: int = 128) -> TanhSpec:
     s_sat = math.atanh(1.0 - target / 4)
-    for degree in range(2, 7):
+    for degree in range(1, 7):
         for w in range(0, 7):
             if w > q_in:
                 break
@@ -321,9 +309,15 @@ class RecipSpec:
     num_shift: int        # y0 = (2^31 / d16) << num_shift  (or >> -num_shift)
     q_two: int            # format of the product D*y (2 is 2 << q_two)
     approx_err: float = 0.0   # relative
+    newton: bool = True       # False: y0 alone (relative error ~1e-4, for loose budgets)
 
     def eval(self, d: np.ndarray) -> np.ndarray:
         d = np.asarray(d, dtype=np.int64)
+        if not self.newton:
+            # divisor rounded, dividend 2^32 - 1: ~2 bits better than the Newton seed
+            d16 = (d + (np.int64(1) << (self.t - 1))) >> self.t if self.t > 0 else d
+            y0 = np.int64(0xFFFFFFFF) // d16
+            return y0 << self.num_shift if self.num_shift >= 0 else y0 >> -self.num_shift
         d16 = d >> self.t
         y0 = (np.int64(1) << 31) // d16
         y0 = y0 << self.num_shift if self.num_shift >= 0 else y0 >> -self.num_shift
@@ -335,19 +329,30 @@ class RecipSpec:
         return y1
 
 
-def design_recip(q_in: int, raw_min: int, raw_max: int) -> RecipSpec:
+def design_recip(q_in: int, raw_min: int, raw_max: int, newton: bool = True) -> RecipSpec:
     vmax = 2.0 ** q_in / raw_min
     q_out = fit_q(vmax * 1.001, cap=60)
-    t = max(0, raw_max.bit_length() - 16)
-    # y0 = 2^(q_out + q_in - t) / d16 ; we compute 2^31 / d16 then shift by (q_out + q_in - t - 31)
-    num_shift = q_out + q_in - t - 31
     q_two = 29            # D*y ~ 1, 2 - D*y in [~0.9, ~1.1]: Q29 has room
-    spec = RecipSpec("recip", q_in, q_out, raw_min, raw_max, t, num_shift, q_two)
     d = np.unique(np.concatenate([np.linspace(raw_min, raw_max, 200001).astype(np.int64),
                                   np.array([raw_min, raw_max], dtype=np.int64)]))
-    got = spec.eval(d) / 2.0 ** q_out
     want = 2.0 ** q_in / d
-    spec.approx_err = float(np.max(np.abs(got - want) / want)) + 2.0 ** -q_out / float(want.min())
-    if spec.approx_err > 2.0 ** -24:
-        raise ValueError(f"recip: relative error {spec.approx_err:g} too large")
+    best = None
+    # Newton: y0 = 2^31 / (d >> t), d >> t ~ 16 bits, then shifted by q_out + q_in - t - 31.
+    # Without: y0 = (2^32 - 1) / round(d / 2^t), t chosen (14..18 bits of divisor) for the
+    # smallest measured error.
+    bits = [16] if newton else [14, 15, 16, 17, 18]
+    for b in bits:
+        t = max(0 if newton else 1, raw_max.bit_length() - b)
+        num_shift = q_out + q_in - t - (31 if newton else 32)
+        spec = RecipSpec("recip", q_in, q_out, raw_min, raw_max, t, num_shift, q_two, newton=newton)
+        y = spec.eval(d)
+        if int(y.max()) > INT32_MAX:
+            continue
+        got = y / 2.0 ** q_out
+        spec.approx_err = float(np.max(np.abs(got - want) / want)) + 2.0 ** -q_out / float(want.min())
+        if best is None or spec.approx_err < best.approx_err:
+            best = spec
+    spec = best
+    if spec is None or spec.approx_err > (2.0 ** -24 if newton else 2.0 ** -10):
+        raise ValueError("recip: relative error too large")
     return spec

@@ -141,6 +141,21 @@ class Counter:
         return self.count, tau, flags
 
 
+def count(law_dir: Path, cpu: str, raw: np.ndarray, work: Path, tau_check=None) -> dict:
+    """Compile law_dir's uprise_law.c for cpu, run it on raw states: instructions and sizes."""
+    obj = compile_object(law_dir, cpu, work / f"{law_dir.name}-{cpu}.o")
+    elf = link_elf(obj, cpu, work / f"{law_dir.name}-{cpu}.elf")
+    c = Counter(elf, cpu)
+    counts = []
+    for i, r in enumerate(raw):
+        k, tau, _fl = c.run(r)
+        if tau_check is not None and tau != int(tau_check[i]):
+            raise RuntimeError(f"{law_dir.name}/{cpu}: unicorn tau {tau} != host tau {int(tau_check[i])} at state {i}")
+        counts.append(k)
+    return {"mean": float(np.mean(counts)), "min": int(np.min(counts)), "max": int(np.max(counts)),
+            "size": size_of(obj), "float_refs": float_helper_refs(obj)}
+
+
 def states(cfg, kind: str, n: int, seed: int = 1) -> np.ndarray:
     """(n, 8) physical states: uniform random in the envelope, or rows of a scenario trace."""
     if kind == "random":

@@ -2,6 +2,7 @@
 or for an STM32 board.
 
     codegen generate [--config FILE] [--out DIR] [--arith fixed|float32] [--rounding nearest|symmetric]
+                     [--tau-error E]
     codegen build --target host|stm32 [--board NAME] [--config FILE] [--out DIR] [--arith ...]
 
 Every user error is one line on stderr and exit status 2.
@@ -28,6 +29,9 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--arith", default="fixed", choices=("fixed", "float32"))
         p.add_argument("--rounding", default="nearest", choices=("nearest", "symmetric"),
                        help="internal rounding: nearest (fast) or symmetric (exactly odd, slower)")
+        p.add_argument("--tau-error", default=None, metavar="E",
+                       help="torque error budget in N m: synthesise the cheapest fixed-point law proven to meet it "
+                            "(overrides the configuration's codegen.tau_error; default: the shipped precision)")
 
     g = sub.add_parser("generate", help="render uprise_law.[ch], uprise_fix.h, uprise_proto.h, uprise.dbc, manifest.json")
     common(g)
@@ -42,9 +46,20 @@ def _generate(a) -> Path:
     from codegen.generate import generate
     from host.config import load_config
 
+    from host.config import check_tau_error
+
+    tau_error = None
+    if a.tau_error is not None:
+        try:
+            v = float(a.tau_error)
+        except ValueError:
+            v = a.tau_error
+        tau_error = check_tau_error(v)
+        if a.arith != "fixed":
+            raise UserError("--tau-error: only with --arith fixed (the float32 law has no proven bound)")
     cfg = load_config(a.config)
     out = Path(a.out) if a.out else DEFAULT_OUT
-    return generate(cfg, out, a.arith, rounding=a.rounding)
+    return generate(cfg, out, a.arith, rounding=a.rounding, tau_error=tau_error)
 
 
 def _check_tools(a) -> None:

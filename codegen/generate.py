@@ -37,13 +37,13 @@ def _g(v: float) -> str:
 ROUNDINGS = ("nearest", "symmetric")
 
 
-def design(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
+def design(cfg, arith: str = "fixed", rounding: str = "nearest", plan=None) -> Design:
     if arith not in ARITHS:
         raise UserError(f"--arith: must be one of {', '.join(ARITHS)}, got {arith!r}")
     try:
         if rounding not in ROUNDINGS:
             raise UserError(f"--rounding: must be one of {', '.join(ROUNDINGS)}, got {rounding!r}")
-        return numeric.build_law(cfg, arith, rounding)
+        return numeric.build_law(cfg, arith, rounding, plan)
     except ValueError as exc:
         raise UserError(f"numeric design failed for {cfg.source}: {exc}") from None
 
@@ -62,7 +62,7 @@ def _context(cfg, d: Design) -> dict:
                          "q_out": p.q_out, "nseg": 1 << p.seg_bits, "degree": p.degree, "q_c": p.q_c,
                          "seg_bits": p.seg_bits, "coef": [[c_int(v) for v in row] for row in p.coef],
                          "ntab": len(p.tmant), "tab": [c_int(v) for v in p.tmant],
-                         "shifts": [f"{v}u" for v in p.tshift], "p_min": p.p_min, "p_max": p.p_max,
+                         "p_min": p.p_min, "p_max": p.p_max,
                          "raw_min": p.raw_min, "zero_is_zero": p.zero_is_zero, "z_shift": p.z_shift,
                          "hmul": ("uq_mul_hi(z, y)" if p.z_shift + 30 == 32 else f"uq_mul(z, y, {30 + p.z_shift}u)"),
                          "horner": list(range(p.degree - 1, -1, -1))})
@@ -90,7 +90,8 @@ def _context(cfg, d: Design) -> dict:
     if d.recip is not None:
         r = d.recip
         recip = {"q_in": r.q_in, "q_out": r.q_out, "raw_min": r.raw_min, "raw_max": r.raw_max, "t": r.t,
-                 "num_shift": r.num_shift, "q_two": r.q_two, "e_shift": r.q_in + r.q_out - r.q_two}
+                 "num_shift": r.num_shift, "q_two": r.q_two, "e_shift": r.q_in + r.q_out - r.q_two,
+                 "newton": r.newton, "num": "0x80000000u" if r.newton else "0xFFFFFFFFu"}
     approx_rows = []
     for p in d.polys:
         approx_rows.append(f"{p.what}: odd/even polynomial degree {p.degree} on [{_g(p.lo)}, {_g(p.hi)}], "
@@ -106,7 +107,8 @@ def _context(cfg, d: Design) -> dict:
         approx_rows.append(f"tanh: {d.tanh.nseg} segments of 2^-{d.tanh.w}, degree {d.tanh.degree}, "
                            f"max error {d.tanh.approx_err:.2e}")
     if d.recip is not None:
-        approx_rows.append(f"1/|D|: 32-bit udiv + one Newton step, relative error {d.recip.approx_err:.2e}")
+        approx_rows.append(f"1/|D|: 32-bit udiv{' + one Newton step' if d.recip.newton else ''}, "
+                           f"relative error {d.recip.approx_err:.2e}")
     if fixed:
         signal_rows = [f"{n.name:<8} Q{n.q:<3} [{n.lo:+.6g}, {n.hi:+.6g}]  +-{n.err:.2g}" for n in d.nodes]
         probes = [{"name": name, "doc": f"{kind}, Q{qi} -> Q{qo}", "call": f"{fn}(x)"}
@@ -119,7 +121,8 @@ def _context(cfg, d: Design) -> dict:
         arith=d.arith, fixed=fixed, source=Path(cfg.source).name if cfg.source else "<built-in>",
         digest=cfg.digest(), wire_rows=wire_rows, x_err=_g(e.x_err), x_err_raw=d.x_err_raw, q_tau=d.q_tau,
         limit=_g(cfg.limits.torque), limit_raw=d.tau_limit_raw, n_sat=len(d.saturating), sat_list=sat_list,
-        err_bound=(f"{d.err_bound:.2e}" if fixed else "(float32: measured, see manifest.json)"),
+        err_bound=(f"{d.proof_bound:.2e}" if fixed else "(float32: measured, see manifest.json)"),
+        err_bound_interval=(f"{d.err_bound:.2e}" if fixed else ""),
         control_hz=int(round(cfg.rate.control_hz)),
         timeout_ticks=int(math.ceil(cfg.limits.timeout_ms * 1e-3 * cfg.rate.control_hz - 1e-9)),
         timeout_ms=_g(cfg.limits.timeout_ms), theta_fall_raw=d.theta_fall_raw, theta_fall=_g(e.theta),
@@ -131,9 +134,31 @@ def _context(cfg, d: Design) -> dict:
     )
 
 
-def render(cfg, arith: str = "fixed", rounding: str = "nearest") -> tuple[Design, dict[str, str]]:
+def choose(cfg, arith: str = "fixed", rounding: str = "nearest", plan=None, tau_error: float | None = None):
+    """(plan, proven bound or None): the given plan, or the one synthesised for tau_error
+    (argument, else the configuration's codegen.tau_error), or the default."""
+    if tau_error is None:
+        tau_error = getattr(getattr(cfg, "codegen", None), "tau_error", None)
+    if plan is not None or tau_error is None or arith != "fixed":
+        return plan, None
+    from codegen.synth import synthesize
+
+    try:
+        c = synthesize(cfg, float(tau_error), rounding)
+    except ValueError as exc:
+        raise UserError(f"--tau-error {tau_error:g}: {exc}") from None
+    return c.plan, c.bound
+
+
+def render(cfg, arith: str = "fixed", rounding: str = "nearest", plan=None,
+           tau_error: float | None = None) -> tuple[Design, dict[str, str]]:
     """The design and the law's file texts (name -> text), without writing anything."""
-    d = design(cfg, arith, rounding)
+    plan, _b = choose(cfg, arith, rounding, plan, tau_error)
+    d = design(cfg, arith, rounding, plan)
+    if d.arith == "fixed":
+        from codegen.proof import FINAL_BOXES, prove
+
+        d.proof_bound = prove(d, FINAL_BOXES).bound
     ctx = _context(cfg, d)
     env = _env()
     files = {"uprise_law.h": env.get_template("uprise_law.h.j2").render(**ctx),
@@ -159,7 +184,9 @@ def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> di
                      "internal": ("to nearest, ties away from zero (exactly odd)" if d.rounding == "symmetric"
                                   else "to nearest, ties up"),
                      "tau": "to nearest, ties away from zero"},
-        "error_bound_tau": (d.err_bound if d.arith == "fixed" else None),
+        "error_bound_tau": (d.proof_bound if d.arith == "fixed" else None),
+        "error_bound_interval": (d.err_bound if d.arith == "fixed" else None),
+        "plan": (d.plan.as_dict() if d.arith == "fixed" and d.plan else None),
         "saturating_ops": list(d.saturating),
         "probes": [{"index": i, "name": name, "kind": kind, "q_in": qi, "q_out": qo}
                    for i, (name, _fn, kind, qi, qo) in enumerate(d.probes)],
@@ -184,10 +211,11 @@ def _write(path: Path, text: str) -> None:
     path.write_text(text, encoding="utf-8", newline="\n")
 
 
-def generate(cfg, out_dir: str | Path, arith: str = "fixed", proto: bool = True, rounding: str = "nearest") -> Path:
+def generate(cfg, out_dir: str | Path, arith: str = "fixed", proto: bool = True, rounding: str = "nearest",
+             plan=None, tau_error: float | None = None) -> Path:
     """Write the law, manifest.json and (proto=True) uprise_proto.h / uprise.dbc."""
     out = Path(out_dir)
-    d, files = render(cfg, arith, rounding)
+    d, files = render(cfg, arith, rounding, plan, tau_error)
     try:
         out.mkdir(parents=True, exist_ok=True)
         for stale in LAW_FILES:

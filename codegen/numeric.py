@@ -53,6 +53,12 @@ class Node:
     const: float | None = None     # constants are folded into products/additions
     pend: tuple | None = None      # lazy product (a, b) not yet emitted: folded into the add that uses it
     emitted: bool = True
+    # for the proof by subdivision (codegen/proof.py): the operation, its operands, the part of
+    # err that does not depend on the state (rounding, approximation) and op-specific data
+    op: str = "in"
+    args: tuple = ()
+    rnd: float = 0.0
+    info: dict = field(default_factory=dict)
 
     @property
     def mag(self) -> float:
@@ -64,7 +70,18 @@ class Stmt:
     ctype: str
     name: str
     expr: str
-    comment: str
+    doc: str
+    node: "Node | None" = None
+
+    @property
+    def comment(self) -> str:
+        """The C comment, from the node's final interval and error (the same numbers as the
+        header's signal table: a poly's range and error are completed after its emission)."""
+        n = self.node
+        if n is None:
+            return self.doc
+        rng = f"[{n.lo:.6g}, {n.hi:.6g}] +-{n.err:.2g} Q{n.q}"
+        return f"{self.doc}  {rng}".strip()
 
 
 @dataclass
@@ -79,17 +96,29 @@ class Func:
     doc: str
 
 
+def _spow_err(gam: float, m: float, d: float, approx_u: float) -> float:
+    """Error of e_C |e_C|^gam (computed as e_C u_C, |u_C - |e_C|^gam| <= approx_u) against
+    e |e|^gam with |e| <= m, |e_C - e| <= d: mean value theorem plus the approximation."""
+    return (1.0 + gam) * (m + d) ** gam * d + (m + d) * approx_u
+
+
 def _imul(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, float]:
     ps = [a[0] * b[0], a[0] * b[1], a[1] * b[0], a[1] * b[1]]
     return min(ps), max(ps)
 
 
 class Builder:
-    def __init__(self, arith: str, prefix: str = "", rounding: str = "nearest") -> None:
+    def __init__(self, arith: str, prefix: str = "", rounding: str = "nearest", trunc: bool = False,
+                 slack: int = 2) -> None:
         assert arith in ("fixed", "float32")
         assert rounding in ("nearest", "symmetric")
         self.arith = arith
         self.sym = rounding == "symmetric"
+        # trunc: products and right shifts floor (one-sided error < 1 LSB, 2 instructions less
+        # than a rounding product on ARMv7-M); slack: bits of a result's format given up to make
+        # a product the high word of smull (shift 32: one instruction)
+        self.trunc = trunc and not self.sym
+        self.slack = slack
         self.mul_fn = "uq_mul_s" if self.sym else "uq_mul"
         self.shr_fn = "uq_shr_s" if self.sym else "uq_shr"
         self._cse: dict[tuple[str, str], Node] = {}
@@ -101,17 +130,9 @@ class Builder:
         self._n = 0
 
     # -- plumbing --------------------------------------------------------------------
-    def _emit_stmt(self, node: Node, expr: str, comment: str = "") -> None:
-        if self.fixed:
-            rng = f"[{node.lo:.6g}, {node.hi:.6g}] +-{node.err:.2g} Q{node.q}"
-            self.stmts.append(Stmt("int32_t", node.name, expr, f"{comment}  {rng}".strip()))
-        else:
-            self.stmts.append(Stmt("float", node.name, expr, comment))
-
     def _emit(self, node: Node, expr: str, comment: str = "") -> Node:
         if self.fixed:
-            rng = f"[{node.lo:.6g}, {node.hi:.6g}] +-{node.err:.2g} Q{node.q}"
-            self.stmts.append(Stmt("int32_t", node.name, expr, f"{comment}  {rng}".strip()))
+            self.stmts.append(Stmt("int32_t", node.name, expr, comment, node))
         else:
             self.stmts.append(Stmt("float", node.name, expr, comment))
         self.nodes.append(node)
@@ -130,7 +151,7 @@ class Builder:
         return n
 
     def const(self, v: float) -> Node:
-        return Node(repr(v), v, v, 0.0, fit_q(abs(v)), const=float(v))
+        return Node(repr(v), v, v, 0.0, fit_q(abs(v)), const=float(v), op="const")
 
     def _align(self, a: Node, q: int) -> tuple[str, float]:
         """Expression of a in Q q and the rounding error added."""
@@ -142,6 +163,8 @@ class Builder:
         if a.q == q:
             return a.name, 0.0
         if a.q > q:
+            if self.trunc:
+                return f"({a.name} >> {a.q - q})", 2.0 ** -q
             return f"{self.shr_fn}({a.name}, {a.q - q}u)", 0.5 * 2.0 ** -q
         k = q - a.q
         return (f"uq_shl({a.name}, {k}u)" if k <= 30 else f"uq_shl64({a.name}, {k}u)"), 0.0
@@ -163,6 +186,7 @@ class Builder:
         n, sat = self._node(name, lo, hi, a.err + b.err, min_q)
         op = "-" if sub else "+"
         if not self.fixed:
+            n.op, n.args = ("sub" if sub else "add"), (a, b)
             return self._emit(n, f"{self._flx(a)} {op} {self._flx(b)}", doc)
         q = n.q
         if not sat:
@@ -179,6 +203,7 @@ class Builder:
         ea, ra = self._align(a, q)
         eb, rb = self._align(b, q)
         n.err += ra + rb
+        n.op, n.args, n.rnd = ("sub" if sub else "add"), (a, b), ra + rb
         if sat:
             self.saturating.append(n.name)
             fn = "uq_sub_sat" if sub else "uq_add_sat"
@@ -188,9 +213,15 @@ class Builder:
     def sub(self, a: Node, b: Node, name: str, doc: str = "", min_q: int | None = None) -> Node:
         return self.add(a, b, name, sub=True, doc=doc, min_q=min_q)
 
-    def mul(self, a: Node, b: Node, name: str, doc: str = "", min_q: int | None = None, lazy: bool = True) -> Node:
+    def mul(self, a: Node, b: Node, name: str, doc: str = "", min_q: int | None = None, lazy: bool = True,
+            spow: tuple[float, Node] | None = None) -> Node:
         """a * b. Lazy (default): the product is emitted inside the one addition that uses it,
-        rounded straight to the sum's format (no extra shift); any other use emits it."""
+        rounded straight to the sum's format (no extra shift); any other use emits it.
+
+        spow = (gamma, u): a is e and b is u = |e|^gamma computed from this same e, so a * b is
+        the signed power e |e|^gamma, Lipschitz with constant (1+gamma) |e|^gamma: its error is
+        (1+gamma) (M+d)^gamma d + (M+d) approx(u), not the product rule's M * err(u), which holds
+        the Hoelder error of u at e ~ 0 against the largest |e| (decorrelated)."""
         if a.const is not None and b.const is None:
             a, b = b, a
         self.use(a)
@@ -212,7 +243,16 @@ class Builder:
             qb = fit_q(abs(b.const))
             eb = abs(int(round(b.const * 2.0 ** qb)) / 2.0 ** qb - b.const)
         err = ma * eb + mb * a.err + a.err * eb
+        if spow is not None:
+            gam, u = spow
+            mlo = 0.0 if a.lo <= 0 <= a.hi else min(abs(a.lo), abs(a.hi))
+            lo, hi = (a.lo * abs(a.lo) ** gam if a.lo < 0 else mlo ** (1 + gam)), a.hi * abs(a.hi) ** gam
+            err = _spow_err(gam, ma, a.err, u.info["approx"])
         n, sat = self._node(name, lo, hi, err, min_q)
+        n.op, n.args = ("spow" if spow else "mul"), (a, b)
+        n.info = {"cerr": eb if b.const is not None else 0.0}
+        if spow is not None:
+            n.info.update(gamma=spow[0], approx=spow[1].info["approx"])
         n.doc = doc
         n.pend = (a, b)
         n.emitted = False
@@ -222,6 +262,7 @@ class Builder:
             qb = fit_q(abs(b.const)) if b.const is not None else b.q
             expr = f"uq_mul_sat({a.name}, {self._bexpr(b, qb)}, {a.q + qb - n.q}, &ovf)"
             n.err += 0.5 * 2.0 ** -n.q
+            n.rnd += 0.5 * 2.0 ** -n.q
             return self._emit(n, expr, doc + " (saturating: not proven)")
         self._cse[key] = n
         if not lazy:
@@ -241,19 +282,19 @@ class Builder:
         want = 32 + q - qa
         if self.sym:
             return best
-        if want <= best and (want >= best - 3 or ma * 2.0 ** -want <= 2.0 ** -q):
+        if want <= best and (want >= best - max(3, self.slack) or ma * 2.0 ** -want <= 2.0 ** -q):
             return want
         return best
 
     def _hi_q(self, n: Node, q: int) -> int:
-        """A format at most 2 bits coarser than q that makes the var*var product n a high word."""
+        """A format at most `slack` bits coarser than q that makes the product n a high word
+        (a constant at its best format)."""
         if self.sym or not self.fixed or n.pend is None or n.emitted:
             return q
         a, b = n.pend
-        if b.const is not None:
-            return q
-        cand = a.q + b.q - 32
-        return cand if q - 2 <= cand <= q else q
+        qb = fit_q(abs(b.const)) if b.const is not None else b.q
+        cand = a.q + qb - 32
+        return cand if q - self.slack <= cand <= q else q
 
     def _product_expr(self, n: Node, q: int) -> tuple[str, float]:
         """The pending product n = a * b at Q q, and the rounding error of that."""
@@ -267,8 +308,9 @@ class Builder:
             qb = self._const_q(b.const, a.q, q, ma)
             braw = int(round(b.const * 2.0 ** qb))
             bexpr = c_int(braw)
-            # the constant's quantisation error at this format (replaces the best-format one)
+            # the constant's quantisation error at this format (added to the best-format one)
             n.err += ma * abs(braw / 2.0 ** qb - b.const)
+            n.info["cerr"] = n.info.get("cerr", 0.0) + abs(braw / 2.0 ** qb - b.const)
         else:
             qb, bexpr = b.q, b.name
         s = a.q + qb - q
@@ -276,6 +318,8 @@ class Builder:
             raise ValueError(f"{n.name}: product shift {s} out of range")
         if s == 32 and not self.sym:
             return f"uq_mul_hi({a.name}, {bexpr})", 2.0 ** -q
+        if s >= 1 and self.trunc:
+            return f"uq_mul_t({a.name}, {bexpr}, {s}u)", 2.0 ** -q
         if s >= 1:
             return f"{self.mul_fn}({a.name}, {bexpr}, {s}u)", 0.5 * 2.0 ** -q
         return f"uq_mul_shl({a.name}, {bexpr}, {-s}u)", 0.0
@@ -289,52 +333,59 @@ class Builder:
             expr, r = self._product_expr(n, n.q)
             n.pend = None
             n.err += r
+            n.rnd += r
             self._emit(n, expr, n.doc)
         return n
 
     def requant(self, a: Node, name: str, doc: str = "") -> Node:
         """a in the best format for its range (an exact left shift, or a rounding right shift)."""
         self.use(a)
-        n = Node(self.prefix + name, a.lo, a.hi, a.err, fit_q(a.mag))
+        n = Node(self.prefix + name, a.lo, a.hi, a.err, fit_q(a.mag), op="requant", args=(a,))
         if not self.fixed:
             return self._emit(n, a.name, doc)
         expr, r = self._align(a, n.q)
         n.err += r
+        n.rnd = r
         return self._emit(n, expr, doc)
 
     def neg(self, a: Node, name: str, doc: str = "") -> Node:
         self.use(a)
-        n = Node(self.prefix + name, -a.hi, -a.lo, a.err, a.q)
+        n = Node(self.prefix + name, -a.hi, -a.lo, a.err, a.q, op="neg", args=(a,))
         return self._emit(n, f"-{a.name}", doc)
 
     def abs(self, a: Node, name: str, doc: str = "") -> Node:
         self.use(a)
         lo = 0.0 if a.lo <= 0 <= a.hi else min(abs(a.lo), abs(a.hi))
-        n = Node(self.prefix + name, lo, max(abs(a.lo), abs(a.hi)), a.err, a.q)
+        n = Node(self.prefix + name, lo, max(abs(a.lo), abs(a.hi)), a.err, a.q, op="abs", args=(a,))
         if not self.fixed:
             return self._emit(n, f"({a.name} < 0.0f ? -{a.name} : {a.name})", doc)
         return self._emit(n, f"({a.name} < 0 ? -{a.name} : {a.name})", doc)
 
     def maxc(self, a: Node, v: float, name: str, doc: str = "") -> Node:
         self.use(a)
-        n = Node(self.prefix + name, max(a.lo, v), max(a.hi, v), a.err, a.q)
+        n = Node(self.prefix + name, max(a.lo, v), max(a.hi, v), a.err, a.q, op="maxc", args=(a,), info={"v": v})
         if not self.fixed:
             return self._emit(n, f"({a.name} < {c_float(v)} ? {c_float(v)} : {a.name})", doc)
         raw = int(round(v * 2.0 ** a.q))
         n.err += abs(raw / 2.0 ** a.q - v)
+        n.rnd = abs(raw / 2.0 ** a.q - v)
         return self._emit(n, f"({a.name} < {c_int(raw)} ? {c_int(raw)} : {a.name})", doc)
 
-    def copysign(self, mag: Node, sgn: Node, name: str, doc: str = "") -> Node:
+    def copysign(self, mag: Node, sgn: Node, name: str, doc: str = "", rho: float = 1.0) -> Node:
+        """sign(sgn) * mag, mag = |sgn|^rho (0 < rho < 1). Where the computed sign is wrong,
+        |sgn| <= err(sgn) = d, so the error is at most mag's plus 2 d^rho."""
         self.use(mag)
         self.use(sgn)
         m = max(abs(mag.lo), abs(mag.hi))
-        n = Node(self.prefix + name, -m, m, mag.err, mag.q)
+        flip = 2.0 * sgn.err ** rho if sgn.err > 0 else 0.0
+        n = Node(self.prefix + name, -m, m, mag.err + flip, mag.q, op="copysign", args=(mag, sgn), info={"rho": rho})
         zero = "0.0f" if not self.fixed else "0"
         return self._emit(n, f"({sgn.name} < {zero} ? -{mag.name} : {mag.name})", doc)
 
-    def call(self, fn: str, arg: Node, name: str, lo: float, hi: float, err: float, q: int, doc: str = "") -> Node:
+    def call(self, fn: str, arg: Node, name: str, lo: float, hi: float, err: float, q: int, doc: str = "",
+             info: dict | None = None) -> Node:
         self.use(arg)
-        n = Node(self.prefix + name, lo, hi, err, q)
+        n = Node(self.prefix + name, lo, hi, err, q, op="call", args=(arg,), info=dict(info or {}))
         return self._emit(n, f"{fn}({arg.name})", doc)
 
     def poly(self, spec: approx.PolySpec, x: Node, name: str, doc: str = "") -> Node:
@@ -360,6 +411,8 @@ class Builder:
         # the exact function's range and the approximation error
         y.lo, y.hi = max(y.lo, spec.f_lo), min(y.hi, spec.f_hi)
         y.err += spec.approx_err
+        y.rnd += spec.approx_err
+        y.info = dict(y.info, poly=spec.name, x=x)
         y.doc = doc
         return y
 
@@ -397,6 +450,11 @@ class Design:
     float_d: str = ""
     tau_negate: bool = True         # fixed: tau = -N R (D > 0) or +N R (R = 1/|D|, D < 0)
     probes: list[tuple[str, str, str, int, int]] = field(default_factory=list)  # (name, fn, kind, q_in, q_out)
+    plan: "Plan | None" = None
+    inputs: dict = field(default_factory=dict)      # input name -> Node (for codegen.proof)
+    out_nodes: tuple = ()                           # (N, R): tau = -+ N R
+    limit: float = 0.0
+    proof_bound: float = float("nan")               # codegen.proof: the bound by subdivision (N m)
 
     @property
     def qformats(self) -> dict[str, int]:
@@ -414,6 +472,16 @@ def wire_formats(cfg) -> dict[str, int]:
     return {k: min(31, fit_q(2.0 * v)) for k, v in bounds.items()}
 
 
+def tau_round_err(limit: float, limit_raw: int, q_tau: int) -> float:
+    """Final rounding of tau (half an LSB) plus the C clip level's distance below the limit."""
+    return 0.5 * 2.0 ** -q_tau + (limit - limit_raw * 2.0 ** -q_tau)
+
+
+def _qraw(v: float, q: int) -> int:
+    """v >= 0 quantised as the inputs are (round half away from zero)."""
+    return int(math.floor(v * 2.0 ** q + 0.5))
+
+
 def _pow_text(num: int, den: int) -> str:
     g = math.gcd(num, den)
     num, den = num // g, den // g
@@ -427,7 +495,32 @@ POLY_TARGET = 2.0 ** -22
 THETA_D_TARGET = 2.0 ** -25
 
 
-def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
+@dataclass(frozen=True)
+class Plan:
+    """The precision decisions of one law: approximation targets, rounding, format slack.
+    ``Plan()`` is the default (the shipped precision); codegen.synth chooses one for a
+    torque error budget."""
+
+    poly: float = POLY_TARGET          # sin/cos polynomials, max abs error
+    theta_d: float = THETA_D_TARGET    # theta_d(phi) polynomial (feeds the Hoelder |e3|^gamma)
+    pow_rel: float = 2.0 ** -24        # |e|^gamma tables, relative
+    tanh: float = 2.0 ** -20           # tanh segments, max abs error
+    newton: bool = True                # 1/|D|: Newton step after the 32-bit division
+    trunc: bool = True                 # products and shifts floor instead of round (default since
+                                       # issue 14: same worst error found, 1/4 fewer instructions)
+    slack: int = 2                     # bits a result may give up for a high-word product
+
+    def describe(self) -> str:
+        return (f"poly {self.poly:.1e}, theta_d {self.theta_d:.1e}, pow rel {self.pow_rel:.1e}, "
+                f"tanh {self.tanh:.1e}, newton {'on' if self.newton else 'off'}, "
+                f"{'truncating' if self.trunc else 'rounding'}, slack {self.slack}")
+
+    def as_dict(self) -> dict:
+        return dict(poly=self.poly, theta_d=self.theta_d, pow_rel=self.pow_rel, tanh=self.tanh,
+                    newton=self.newton, trunc=self.trunc, slack=self.slack)
+
+
+def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan | None = None) -> Design:
     from host.model import Coeffs
 
     g = cfg.controller
@@ -438,9 +531,14 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
     q_tau = wq["tau"]
     env_bound = {"x": env.x, "x_d": env.x, "xdot": env.xdot, "xdot_d": env.xdot, "xddot_d": env.xddot_d,
                  "theta": env.theta, "thetadot": env.thetadot, "phi": env.phi}
-    env_raw = {n: int(math.floor(env_bound[n] * 2.0 ** qin[n])) for n in WIRE}
-    x_err_raw = int(math.floor(env.x_err * 2.0 ** qin["x"]))
-    b = Builder(arith, rounding=rounding)
+    # The envelope's edges are inside: the raw limit is the edge quantised as the inputs are
+    # (half away from zero, host.claw.quantize), and the analysis covers up to that raw value.
+    env_raw = {n: _qraw(env_bound[n], qin[n]) for n in WIRE}
+    x_err_raw = _qraw(env.x_err, qin["x"])
+    eb = {n: env_raw[n] / 2.0 ** qin[n] for n in WIRE}
+    eb["x_err"] = x_err_raw / 2.0 ** qin["x"]
+    plan = plan or Plan()
+    b = Builder(arith, rounding=rounding, trunc=plan.trunc, slack=plan.slack)
     fx = b.fixed
     polys: list[approx.PolySpec] = []
     pows: list[approx.PowSpec] = []
@@ -456,27 +554,28 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
         return b.param(name, lo, hi, q)
 
     # e1 = x - x_d: |e1| <= x_err is checked before (in int64), so the int32 difference is exact.
-    e1 = inp("e1", -env.x_err, env.x_err, qin["x"], "(int32_t)((int64_t)in->x - (int64_t)in->x_d)")
-    e2 = inp("e2", -2 * env.xdot, 2 * env.xdot, qin["xdot"], "in->xdot - in->xdot_d")
-    th = inp("th", -env.theta, env.theta, qin["theta"], "in->theta")
-    e4 = inp("e4", -env.thetadot, env.thetadot, qin["thetadot"], "in->thetadot")
-    ph = inp("ph", -env.phi, env.phi, qin["phi"], "in->phi")
-    xdd = inp("xdd", -env.xddot_d, env.xddot_d, qin["xddot_d"], "in->xddot_d")
+    e1 = inp("e1", -eb["x_err"], eb["x_err"], qin["x"], "(int32_t)((int64_t)in->x - (int64_t)in->x_d)")
+    e2 = inp("e2", -2 * eb["xdot"], 2 * eb["xdot"], qin["xdot"], "in->xdot - in->xdot_d")
+    th = inp("th", -eb["theta"], eb["theta"], qin["theta"], "in->theta")
+    e4 = inp("e4", -eb["thetadot"], eb["thetadot"], qin["thetadot"], "in->thetadot")
+    ph = inp("ph", -eb["phi"], eb["phi"], qin["phi"], "in->phi")
+    xdd = inp("xdd", -eb["xddot_d"], eb["xddot_d"], qin["xddot_d"], "in->xddot_d")
+    inputs = {"e1": e1, "e2": e2, "th": th, "e4": e4, "ph": ph, "xdd": xdd}
     # e1 in its own best format (exact left shift) for the fractional powers
     if fx:
         e1 = b.requant(e1, "e1n", doc="e1 in its best format")
 
     # ---- trigonometry (polynomials; domains from the envelope) ----------------------
-    psi_max = env.theta + env.phi
+    psi_max = eb["theta"] + eb["phi"]
     psi = b.add(th, ph, "psi", doc="theta + phi")
-    tgt = POLY_TARGET
+    tgt = plan.poly
     sp = approx.design_poly("sin_psi", "sin(theta+phi)", np.sin, -psi_max, psi_max, "odd", tgt)
     cp = approx.design_poly("cos_psi", "cos(theta+phi)", np.cos, -psi_max, psi_max, "even", tgt)
-    st = approx.design_poly("sin_th", "sin(theta)", np.sin, -env.theta, env.theta, "odd", tgt)
+    st = approx.design_poly("sin_th", "sin(theta)", np.sin, -eb["theta"], eb["theta"], "odd", tgt)
     ratio = k.slope_ratio
     tdp = approx.design_poly("theta_d", "theta_d = asin(r (m_p+m_w)/(m_p l) sin(phi))",
-                             lambda p: np.arcsin(ratio * np.sin(p)), -env.phi, env.phi, "odd", THETA_D_TARGET)
-    sph = approx.design_poly("sin_ph", "sin(phi)", np.sin, -env.phi, env.phi, "odd", tgt)
+                             lambda p: np.arcsin(ratio * np.sin(p)), -eb["phi"], eb["phi"], "odd", plan.theta_d)
+    sph = approx.design_poly("sin_ph", "sin(phi)", np.sin, -eb["phi"], eb["phi"], "odd", tgt)
     polys += [sp, cp, st, tdp, sph]
     sps = b.poly(sp, psi, "sps", "sin(psi)")
     cps = b.poly(cp, psi, "cps", "cos(psi)")
@@ -488,7 +587,7 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
     # ---- the two sliding surfaces -----------------------------------------------------
     tanh_spec = None
 
-    def channel(i: int, e: Node, edot: Node, alpha: float, beta: float, p: int, q: int):
+    def channel(i: int, e: Node, edot: Node, alpha: float, beta: float, p: int, q: int, en: str):
         """(s_i, A_i without the reference acceleration): s = edot + alpha e + beta sig(e)^rho,
         A = edot (alpha + rho beta |e|^(rho-1))."""
         rho = q / p
@@ -502,7 +601,7 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
                 gain = b.const(alpha)
             A = b.mul(edot, gain, f"A{i}", f"(alpha{i} + rho beta |e|^(rho-1)) edot")
             return s, A
-        m = b.abs(e, f"m{i}", f"|e{i}|")
+        m = b.abs(e, f"m{i}", f"|{en}|")
         if rho > 1:
             gam = rho - 1.0
             dom_lo = 0.0
@@ -510,13 +609,13 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
         else:
             gam = rho - 1.0
             dom_lo = g.e_floor
-            u_in = b.maxc(m, g.e_floor, f"mf{i}", f"max(|e{i}|, e_floor)")
+            u_in = b.maxc(m, g.e_floor, f"mf{i}", f"max(|{en}|, e_floor)")
         u = pow_node(i, f"u{i}", u_in, gam, _pow_text(q - p, p), dom_lo)
         if rho > 1:
-            sig = b.mul(e, u, f"sig{i}", f"sig(e{i})^rho{i} = e |e|^(rho-1)")
+            sig = b.mul(e, u, f"sig{i}", f"sig({en})^rho{i} = {en} |{en}|^(rho{i}-1)", spow=(gam, u))
         else:
             pm = pow_node(i, f"pw{i}", m, rho, _pow_text(q, p), 0.0, suffix="r")
-            sig = b.copysign(pm, e, f"sig{i}", f"sig(e{i})^rho{i}")
+            sig = b.copysign(pm, e, f"sig{i}", f"sig({en})^rho{i}", rho=rho)
         s = b.add(s, b.mul(sig, b.const(beta), f"bs{i}"), f"s{i}", doc=f"s{i}")
         gain = b.add(b.const(alpha), b.mul(u, b.const(rho * beta), f"rbu{i}"), f"gn{i}")
         A = b.mul(edot, gain, f"A{i}", f"(alpha{i} + rho beta |e|^(rho-1)) edot")
@@ -529,7 +628,7 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
         if fx:
             raw_max = int(math.ceil(hi * 2.0 ** u.q))
             raw_min = max(1, int(math.floor(lo_eff * 2.0 ** u.q))) if dom_lo > 0 else 1
-            spec = approx.design_pow(fn, gam, text, u.q, raw_min, raw_max)
+            spec = approx.design_pow(fn, gam, text, u.q, raw_min, raw_max, rel_target=plan.pow_rel)
             pows.append(spec)
             vmax = max((raw_min / 2.0 ** u.q) ** gam, (raw_max / 2.0 ** u.q) ** gam)
             vmin = 0.0 if gam > 0 else min((raw_min / 2.0 ** u.q) ** gam, (raw_max / 2.0 ** u.q) ** gam)
@@ -543,27 +642,30 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
             else:
                 perr = abs(gam) * lo_eff ** (gam - 1) * u.err
             probes.append((fn, fn, "pow", u.q, spec.q_out))
-            return b.call(fn, u, name, vmin, vmax, spec.approx_err + perr, spec.q_out, f"|.|^({text})")
+            return b.call(fn, u, name, vmin, vmax, spec.approx_err + perr, spec.q_out, f"|.|^({text})",
+                          info={"kind": "pow", "gamma": gam, "dom_lo": lo_eff, "approx": spec.approx_err})
         pows.append(_float_pow_spec(fn, gam, text, lo_eff, hi))
         vmax = max(lo_eff ** gam if lo_eff > 0 else 0.0, hi ** gam)
-        return b.call(fn, u, name, 0.0, vmax, 0.0, 0, f"|.|^({text})")
+        return b.call(fn, u, name, 0.0, vmax, 0.0, 0, f"|.|^({text})",
+                      info={"kind": "pow", "gamma": gam, "dom_lo": lo_eff, "approx": 0.0})
 
-    s1, A1 = channel(1, e1, e2, g.alpha1, g.beta1, g.p1, g.q1)
+    s1, A1 = channel(1, e1, e2, g.alpha1, g.beta1, g.p1, g.q1, "e1")
     A1 = b.sub(A1, xdd, "A1x", doc="A1 - xddot_d")
-    s2, A2 = channel(2, e3, e4, g.alpha2, g.beta2, g.p2, g.q2)
+    s2, A2 = channel(2, e3, e4, g.alpha2, g.beta2, g.p2, g.q2, "e3")
     S = b.add(b.mul(s1, b.const(g.k1), "k1s1"), b.mul(s2, b.const(g.k2), "k2s2"), "S", doc="S = k1 s1 + k2 s2")
     if g.switching == "tanh":
         if fx:
-            tanh_spec = approx.design_tanh(S.q, S.mag)
-            th_s = b.call("uprise_tanh", S, "tS", -1.0, 1.0, tanh_spec.approx_err + S.err, tanh_spec.q_out, "tanh(S)")
+            tanh_spec = approx.design_tanh(S.q, S.mag, target=plan.tanh)
+            th_s = b.call("uprise_tanh", S, "tS", -1.0, 1.0, tanh_spec.approx_err + S.err, tanh_spec.q_out, "tanh(S)",
+                          info={"kind": "tanh", "approx": tanh_spec.approx_err})
             probes.append(("uprise_tanh", "uprise_tanh", "tanh", S.q, tanh_spec.q_out))
         else:
             tanh_spec = _float_tanh_spec(S.mag)
-            th_s = b.call("uprise_tanh", S, "tS", -1.0, 1.0, 0.0, 0, "tanh(S)")
+            th_s = b.call("uprise_tanh", S, "tS", -1.0, 1.0, 0.0, 0, "tanh(S)", info={"kind": "tanh", "approx": 0.0})
     else:
         # sign(S): exact, as the reference's np.sign (0 at 0)
         b.use(S)
-        n = Node("tS", -1.0, 1.0, 0.0, 30)
+        n = Node("tS", -1.0, 1.0, 0.0, 30, op="sign", args=(S,))
         if fx:
             th_s = b._emit(n, "(S > 0 ? INT32_C(1073741824) : (S < 0 ? -INT32_C(1073741824) : 0))", "sign(S)")
         else:
@@ -603,14 +705,20 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
         Dm = b.neg(D, "Dm", "|D|") if negD else D
         raw_min = int(math.floor((Dm.lo - Dm.err) * 2.0 ** Dm.q))
         raw_max = int(math.ceil((Dm.hi + Dm.err) * 2.0 ** Dm.q))
-        recip_spec = approx.design_recip(Dm.q, raw_min, raw_max)
+        recip_spec = approx.design_recip(Dm.q, raw_min, raw_max, newton=plan.newton)
         R = b.call("uprise_recip", Dm, "R", 1 / Dm.hi, 1 / Dm.lo,
                    recip_spec.approx_err / Dm.lo + Dm.err / (Dm.lo - Dm.err) ** 2, recip_spec.q_out,
-                   "1/|D| (Newton-Raphson)")
+                   "1/|D| (Newton-Raphson)" if plan.newton else "1/|D| (one division)",
+                   info={"kind": "recip", "approx": recip_spec.approx_err})
         probes.append(("uprise_recip", "uprise_recip", "recip", Dm.q, recip_spec.q_out))
         tau_shift = N.q + R.q - q_tau
         nmax = max(abs(N.lo), abs(N.hi))
-        err_bound = nmax * R.err + R.hi * N.err + N.err * R.err + 0.5 * 2.0 ** -q_tau
+        # tau_C = clip(N_C R_C): against clip(N R) the relative error r of R costs at most
+        # limit |r| (clip is 1-Lipschitz and saturates), N's error R N.err; + the final rounding
+        # and the C's clip level limit_raw / 2^q_tau below the limit
+        rel = R.err / R.lo
+        r_part = min(nmax * R.err + N.err * R.err, limit * rel)
+        err_bound = r_part + R.hi * N.err + tau_round_err(limit, tau_limit_raw, q_tau)
         n_name, r_name, q_n, q_r = N.name, R.name, N.q, R.q
     else:
         tau_shift, err_bound = 0, float("nan")
@@ -621,7 +729,8 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest") -> Design:
                   funcs=funcs, stmts=b.stmts, nodes=b.nodes, polys=polys, pows=pows, tanh=tanh_spec,
                   recip=recip_spec, n_name=n_name, r_name=r_name, q_n=q_n, q_r=q_r, tau_shift=tau_shift,
                   saturating=b.saturating, err_bound=err_bound, notes=notes, probes=probes,
-                  float_n=N.name, float_d=D.name, tau_negate=not negD, rounding=rounding)
+                  float_n=N.name, float_d=D.name, tau_negate=not negD, rounding=rounding,
+                  plan=plan, inputs=inputs, out_nodes=(N, R if fx else D), limit=limit)
 
 
 # ---- float32 variants of the table helpers (same segmentation, float tables) -----------

@@ -82,6 +82,13 @@ class Envelope:
 
 
 @dataclass(frozen=True)
+class Codegen:
+    """Optional [codegen] section: tau_error (N m) makes `codegen generate` synthesise the
+    cheapest fixed-point law proven to meet it (codegen/synth.py); absent: the default plan."""
+    tau_error: float | None = None
+
+
+@dataclass(frozen=True)
 class Config:
     plant: Plant
     controller: Gains
@@ -89,6 +96,7 @@ class Config:
     limits: Limits
     envelope: Envelope
     source: str = "<built-in>"
+    codegen: Codegen = Codegen()
 
     def replace(self, **sections: Any) -> "Config":
         """A copy with whole sections or single fields replaced: replace(controller={"beta1": 0})."""
@@ -105,6 +113,8 @@ class Config:
     def as_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d.pop("source")
+        if self.codegen == Codegen():
+            d.pop("codegen")      # the default: digests of configurations without it unchanged
         return d
 
     def digest(self) -> str:
@@ -147,17 +157,36 @@ def _build(section: str, cls: type, raw: Any) -> Any:
     return cls(**values)
 
 
+def _codegen(raw: Any) -> Codegen:
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"codegen: must be a table, got {type(raw).__name__}")
+    for key in raw:
+        if key != "tau_error":
+            raise ConfigError(f"codegen.{key}: unknown field (known: tau_error)")
+    v = raw.get("tau_error")
+    if v is None:
+        return Codegen()
+    return Codegen(tau_error=check_tau_error(v, "codegen.tau_error"))
+
+
+def check_tau_error(v: Any, what: str = "--tau-error") -> float:
+    """A torque error budget: a finite number in (0, 100] N m."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 < v <= 100:
+        raise ConfigError(f"{what}: must be a number in (0, 100] N m, got {v!r}")
+    return float(v)
+
+
 def from_mapping(raw: Mapping[str, Any], source: str = "<mapping>") -> Config:
     """Build and validate a Config from a parsed TOML document."""
     for key in raw:
-        if key not in _SECTIONS:
-            raise ConfigError(f"{key}: unknown section (known: {', '.join(_SECTIONS)})")
+        if key not in _SECTIONS and key != "codegen":
+            raise ConfigError(f"{key}: unknown section (known: {', '.join(_SECTIONS)}, codegen)")
     parts = {}
     for name, cls in _SECTIONS.items():
         if name not in raw:
             raise ConfigError(f"{name}: missing section")
         parts[name] = _build(name, cls, raw[name])
-    cfg = Config(**parts, source=source)
+    cfg = Config(**parts, source=source, codegen=_codegen(raw.get("codegen", {})))
     validate(cfg)
     return cfg
 
@@ -224,6 +253,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"envelope.theta: must be below pi/2 (the robot lies on the ground), got {e.theta!r}")
     if e.phi >= math.pi / 2:
         raise ConfigError(f"envelope.phi: must be below pi/2, got {e.phi!r}")
+    if cfg.codegen.tau_error is not None:
+        check_tau_error(cfg.codegen.tau_error, "codegen.tau_error")
     # Deferred import: host.model depends on this module's dataclasses.
     from host.model import check_envelope
 

@@ -32,6 +32,13 @@ static inline int32_t uq_mul_hi(int32_t a, int32_t b)
     return (int32_t)(((int64_t)a * (int64_t)b) >> 32);
 }
 
+/* floor(a * b / 2^s), 1 <= s <= 62: a plain truncation (error < 1 LSB, downwards), two
+ * instructions fewer than uq_mul on ARMv7-M; chosen where the error budget allows it */
+static inline int32_t uq_mul_t(int32_t a, int32_t b, unsigned s)
+{
+    return (int32_t)(((int64_t)a * (int64_t)b) >> s);
+}
+
 /* the same with ties away from zero: exactly odd, uq_mul_s(-a, b) = -uq_mul_s(a, b) */
 static inline int32_t uq_mul_s(int32_t a, int32_t b, unsigned s)
 {

@@ -16,7 +16,7 @@
  * x_d     | 20 | m       | +-512         raw 536870912    | 9.54e-07
  * xdot_d  | 27 | m/s     | +-4           raw 536870912    | 7.45e-09
  * xddot_d | 27 | m/s^2   | +-4           raw 536870912    | 7.45e-09
- * phi     | 31 | rad     | +-0.35        raw 751619276    | 4.66e-10
+ * phi     | 31 | rad     | +-0.35        raw 751619277    | 4.66e-10
  * x - x_d must also satisfy |x - x_d| <= 4 m (raw 4194304).
  *
  * Output: tau (N m, Q26) saturated to +-12 N m (raw 805306368), flags:
@@ -25,8 +25,9 @@
  *   UPRISE_FLAG_REJECTED   an input is INT32_MIN (the "no value" code, not negatable); tau = 0
  *   UPRISE_FLAG_OVERFLOW   a saturating internal operation clipped (0 such operations
  *                          in this law: every intermediate is proven to fit)
- * Accuracy inside the envelope: |tau - tau_exact| <= 8.14e-05 N m (proven bound, before the
- * clip; tau_exact = the float64 reference of host/controller.py at the same raw inputs).
+ * Accuracy inside the envelope: |tau - tau_exact| <= 1.56e-05 N m (proven bound, both
+ * clipped to the limit; tau_exact = the float64 reference of host/controller.py at the same raw
+ * inputs): interval pass 5.03e-05, sharpened by subdivision (codegen/proof.py).
  */
 #ifndef UPRISE_LAW_H
 #define UPRISE_LAW_H
@@ -57,7 +58,7 @@ extern "C" {
 #define UPRISE_ENV_X_D 536870912
 #define UPRISE_ENV_XDOT_D 536870912
 #define UPRISE_ENV_XDDOT_D 536870912
-#define UPRISE_ENV_PHI 751619276
+#define UPRISE_ENV_PHI 751619277
 #define UPRISE_ENV_X_ERR 4194304
 
 #define UPRISE_CONTROL_HZ 1000u
@@ -85,9 +86,9 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out);  /* pure
 
 #ifdef UPRISE_LAW_PROBE
 /* Test hook (built only with -DUPRISE_LAW_PROBE): evaluates one internal approximation. */
-#define UPRISE_PROBE_UPRISE_POW1D 0u   /* pow, Q28 -> Q30 */
-#define UPRISE_PROBE_UPRISE_POW2D 1u   /* pow, Q29 -> Q30 */
-#define UPRISE_PROBE_UPRISE_TANH 2u   /* tanh, Q22 -> Q30 */
+#define UPRISE_PROBE_UPRISE_POW1D 0u   /* pow, Q28 -> Q28 */
+#define UPRISE_PROBE_UPRISE_POW2D 1u   /* pow, Q29 -> Q28 */
+#define UPRISE_PROBE_UPRISE_TANH 2u   /* tanh, Q20 -> Q30 */
 #define UPRISE_PROBE_UPRISE_RECIP 3u   /* recip, Q28 -> Q31 */
 int32_t uprise_law_probe(unsigned fn, int32_t x);
 #endif

@@ -360,7 +360,7 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out)
         || (uint32_t)in->x_d + 536870912u > 1073741824u
         || (uint32_t)in->xdot_d + 536870912u > 1073741824u
         || (uint32_t)in->xddot_d + 536870912u > 1073741824u
-        || (uint32_t)in->phi + 751619276u > 1503238552u) {
+        || (uint32_t)in->phi + 751619277u > 1503238554u) {
         if (in->x == INT32_MIN) {
             flags |= UPRISE_FLAG_REJECTED | UPRISE_FLAG_ENVELOPE;
         } else if (in->x > 536870912 || in->x < -536870912) {
@@ -398,7 +398,7 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out)
         }
         if (in->phi == INT32_MIN) {
             flags |= UPRISE_FLAG_REJECTED | UPRISE_FLAG_ENVELOPE;
-        } else if (in->phi > 751619276 || in->phi < -751619276) {
+        } else if (in->phi > 751619277 || in->phi < -751619277) {
             flags |= UPRISE_FLAG_ENVELOPE;
         }
     }
@@ -422,7 +422,7 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out)
         const float xdd = (float)(in->xddot_d) * 7.450580597e-09f;  /* converted input */
         const float psi = th + ph;  /* theta + phi */
         const float x2_psi = psi * psi;
-        const float sps_p3 = -1.982351729e-04f + x2_psi * 2.643730087e-06f;
+        const float sps_p3 = -1.982351729e-04f + x2_psi * 2.643730082e-06f;
         const float sps_p2 = 8.333218098e-03f + x2_psi * sps_p3;
         const float sps_p1 = -1.666666404e-01f + x2_psi * sps_p2;
         const float sps_p0 = 9.999999990e-01f + x2_psi * sps_p1;
@@ -437,21 +437,21 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out)
         const float x2_ph = ph * ph;
         const float sphi_p1 = -1.666649960e-01f + x2_ph * 8.296944704e-03f;
         const float sphi_p0 = 9.999999886e-01f + x2_ph * sphi_p1;
-        const float thd_p2 = 5.716958719e-02f + x2_ph * 4.838835335e-02f;
+        const float thd_p2 = 5.716958719e-02f + x2_ph * 4.838835336e-02f;
         const float thd_p1 = 9.469985973e-02f + x2_ph * thd_p2;
         const float thd_p0 = 1.211923012e+00f + x2_ph * thd_p1;
         const float e3 = th - ph * thd_p0;  /* theta - theta_d */
         const float sl1 = e2 + e1 * 2.500000000e+00f;
         const float m1 = (e1 < 0.0f ? -e1 : e1);  /* |e1| */
         const float u1 = uprise_pow1d(m1);  /* |.|^(4/9) */
-        const float sig1 = e1 * u1;  /* sig(e1)^rho1 = e |e|^(rho-1) */
+        const float sig1 = e1 * u1;  /* sig(e1)^rho1 = e1 |e1|^(rho1-1) */
         const float s1 = sl1 + sig1 * 1.500000000e-02f;  /* s1 */
         const float gn1 = 2.500000000e+00f + u1 * 2.166666667e-02f;
         const float A1x = e2 * gn1 - xdd;  /* A1 - xddot_d */
         const float sl2 = e4 + e3 * 6.000000000e+00f;
-        const float m2 = (e3 < 0.0f ? -e3 : e3);  /* |e2| */
+        const float m2 = (e3 < 0.0f ? -e3 : e3);  /* |e3| */
         const float u2 = uprise_pow2d(m2);  /* |.|^(4/9) */
-        const float sig2 = e3 * u2;  /* sig(e2)^rho2 = e |e|^(rho-1) */
+        const float sig2 = e3 * u2;  /* sig(e3)^rho2 = e3 |e3|^(rho2-1) */
         const float s2 = sl2 + sig2 * 1.500000000e-02f;  /* s2 */
         const float gn2 = 6.000000000e+00f + u2 * 2.166666667e-02f;
         const float S = s1 * 1.700000000e+01f + s2 * 3.000000000e+00f;  /* S = k1 s1 + k2 s2 */

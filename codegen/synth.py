@@ -1,0 +1,133 @@
+"""Error-budget-driven synthesis: the cheapest law whose proven torque error is <= E.
+
+    codegen generate --tau-error E        (or [codegen] tau_error = E in the configuration)
+
+The knobs (codegen.numeric.Plan) each have a ladder of levels from cheap to precise:
+polynomial targets (sin/cos, theta_d), the |e|^gamma tables' relative target, tanh's target,
+the Newton step of 1/|D|, truncating or rounding products, and how many bits a result may
+give up so that a product is the high word of smull. A greedy descent starts from the
+cheapest plan and, while the proven bound (codegen.proof) exceeds E, takes the single-knob
+step with the best bound decrease per estimated instruction; the result is then proven
+with the full subdivision. The cost is a static estimate of Cortex-M3 instructions per
+step (``estimate``), calibrated against codegen/bench.py's unicorn counts (python -m
+codegen.pareto prints both).
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, replace
+
+from codegen.numeric import Design, Plan, build_law
+
+LADDERS = {
+    "poly": [2.0 ** -10, 2.0 ** -13, 2.0 ** -16, 2.0 ** -19, 2.0 ** -22],
+    "theta_d": [2.0 ** -14, 2.0 ** -17, 2.0 ** -20, 2.0 ** -23, 2.0 ** -25],
+    "pow_rel": [2.0 ** -8, 2.0 ** -12, 2.0 ** -16, 2.0 ** -20, 2.0 ** -24],
+    "tanh": [2.0 ** -8, 2.0 ** -11, 2.0 ** -14, 2.0 ** -17, 2.0 ** -20],
+    "newton": [False, True],
+    "trunc": [True, False],
+    "slack": [8, 4, 2],
+}
+SEARCH_BOXES = 60
+
+# Cortex-M3 instructions (arm-none-eabi-gcc 12.2 -O2): least squares on unicorn counts of
+# 15 plans (the default and 14 random ladder levels; residual within +-5 instructions), with
+# tanh's degree weight set by hand (collinear with the others in that sample). python -m
+# codegen.pareto prints the estimate beside the measured count.
+W = {"base": 80.2, "mul_hi": 2.86, "mul_round": 7.72, "mul_t": 4.63, "shr": 3.61, "shl": 6.81,
+     "pow_deg": 4.51, "tanh_deg": 3.0, "newton": 19.8}
+
+
+def features(d: Design) -> dict[str, float]:
+    text = " ".join(s.expr for s in d.stmts)
+    f = {k: 0.0 for k in W}
+    f["base"] = 1.0
+    f["mul_hi"] = len(re.findall(r"uq_mul_hi\(", text))
+    f["mul_round"] = len(re.findall(r"uq_mul(_s)?\(", text))
+    f["mul_t"] = len(re.findall(r"uq_mul_t\(", text))
+    f["shr"] = len(re.findall(r"uq_shr(_s)?\(", text)) + len(re.findall(r">> \d+\)", text))
+    f["shl"] = len(re.findall(r"uq_shl(64)?\(", text))
+    f["pow_deg"] = sum(p.degree for p in d.pows)
+    if d.tanh is not None:
+        f["tanh_deg"] = float(d.tanh.degree)
+    if d.recip is not None:
+        f["newton"] = float(d.recip.newton)
+    return f
+
+
+def estimate(d: Design) -> float:
+    """Static estimate of the Cortex-M3 instructions of one uprise_law_step."""
+    f = features(d)
+    return sum(W[k] * v for k, v in f.items())
+
+
+@dataclass
+class Choice:
+    plan: Plan
+    design: Design
+    bound: float           # proven (subdivision), N m
+    cost: float            # estimated M3 instructions
+    steps: list[str]
+
+
+def _eval(cfg, plan: Plan, rounding: str, boxes: int) -> tuple[Design, float, float]:
+    from codegen.proof import prove
+
+    d = build_law(cfg, "fixed", rounding, plan)
+    return d, prove(d, boxes).bound, estimate(d)
+
+
+def synthesize(cfg, tau_error: float, rounding: str = "nearest") -> Choice:
+    """The cheapest plan found whose proven bound is <= tau_error (ValueError if none)."""
+    if not tau_error > 0:
+        raise ValueError(f"tau_error must be positive, got {tau_error!r}")
+    level = {k: 0 for k in LADDERS}
+
+    def plan_of(lv):
+        return Plan(**{k: LADDERS[k][i] for k, i in lv.items()})
+
+    d, bound, cost = _eval(cfg, plan_of(level), rounding, SEARCH_BOXES)
+    steps = [f"start: bound {bound:.2e}, ~{cost:.0f} instr"]
+    while bound > tau_error:
+        best = None
+        for k in LADDERS:
+            if level[k] + 1 >= len(LADDERS[k]):
+                continue
+            lv = dict(level, **{k: level[k] + 1})
+            try:
+                dk, bk, ck = _eval(cfg, plan_of(lv), rounding, SEARCH_BOXES)
+            except ValueError:
+                continue
+            gain = (bound - bk) / max(ck - cost, 1.0)
+            if bk < bound and (best is None or gain > best[0]):
+                best = (gain, k, lv, dk, bk, ck)
+        if best is None:
+            raise ValueError(f"no plan reaches a proven torque error of {tau_error:g} N m "
+                             f"(best {bound:.3g} N m)")
+        _g, k, level, d, bound, cost = best
+        steps.append(f"{k} -> {LADDERS[k][level[k]]:g}: bound {bound:.2e}, ~{cost:.0f} instr")
+    plan = plan_of(level)
+    # drop knobs tightened early that the final plan no longer needs (cheapest first)
+    for k in LADDERS:
+        while level[k] > 0:
+            lv = dict(level, **{k: level[k] - 1})
+            try:
+                dk, bk, ck = _eval(cfg, plan_of(lv), rounding, SEARCH_BOXES)
+            except ValueError:
+                break
+            if bk > tau_error or ck > cost:
+                break
+            level, d, bound, cost = lv, dk, bk, ck
+            steps.append(f"{k} back to {LADDERS[k][level[k]]:g}: bound {bound:.2e}, ~{cost:.0f} instr")
+        plan = plan_of(level)
+    from codegen.proof import FINAL_BOXES, prove
+
+    final = prove(d, FINAL_BOXES).bound
+    return Choice(plan, d, min(final, bound), cost, steps)
+
+
+def default_plan() -> Plan:
+    return Plan()
+
+
+__all__ = ["Choice", "LADDERS", "estimate", "features", "synthesize", "default_plan", "replace"]
