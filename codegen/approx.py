@@ -9,6 +9,7 @@ the maximum over a dense sweep of that model, and the tests check the C against 
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -165,6 +166,7 @@ class PowSpec:
         return out
 
 
+@functools.lru_cache(maxsize=256)      # pure; the synthesis asks for the same tables many times
 def design_pow(name: str, gamma: float, gamma_text: str, q_in: int, raw_min: int, raw_max: int,
                rel_target: float = 2.0 ** -24) -> PowSpec:
     """|u|^gamma for raw u in [raw_min, raw_max] (Q q_in), 0 for u = 0 when gamma > 0."""
@@ -259,6 +261,7 @@ class TanhSpec:
         return np.where(s < 0, -y, y)
 
 
+@functools.lru_cache(maxsize=256)
 def design_tanh(q_in: int, in_max: float, target: float = 2.0 ** -20, max_seg: int = 128) -> TanhSpec:
     s_sat = math.atanh(1.0 - target / 4)
     for degree in range(1, 7):
@@ -329,6 +332,7 @@ class RecipSpec:
         return y1
 
 
+@functools.lru_cache(maxsize=256)
 def design_recip(q_in: int, raw_min: int, raw_max: int, newton: bool = True) -> RecipSpec:
     vmax = 2.0 ** q_in / raw_min
     q_out = fit_q(vmax * 1.001, cap=60)

@@ -77,15 +77,33 @@ def _eval(cfg, plan: Plan, rounding: str, boxes: int) -> tuple[Design, float, fl
     return d, prove(d, boxes).bound, estimate(d)
 
 
+_CACHE: dict[tuple, Choice] = {}
+
+
 def synthesize(cfg, tau_error: float, rounding: str = "nearest") -> Choice:
-    """The cheapest plan found whose proven bound is <= tau_error (ValueError if none)."""
+    """The cheapest plan found whose proven bound is <= tau_error (ValueError if none).
+    Deterministic, so memoised per process on (configuration content, budget, rounding)."""
     if not tau_error > 0:
         raise ValueError(f"tau_error must be positive, got {tau_error!r}")
+    from host.config import Codegen
+
+    key = (cfg.replace(codegen=Codegen()).digest(), float(tau_error), rounding)
+    if key not in _CACHE:
+        _CACHE[key] = _synthesize(cfg, tau_error, rounding)
+    return _CACHE[key]
+
+
+def _synthesize(cfg, tau_error: float, rounding: str) -> Choice:
     level = {k: 0 for k in LADDERS}
 
     def plan_of(lv):
         return Plan(**{k: LADDERS[k][i] for k, i in lv.items()})
 
+    # the most precise plan first: an unreachable budget is one evaluation, not a full descent
+    top = {k: len(v) - 1 for k, v in LADDERS.items()}
+    _d, tb, _c = _eval(cfg, plan_of(top), rounding, SEARCH_BOXES)
+    if tb > tau_error:
+        raise ValueError(f"no plan reaches a proven torque error of {tau_error:g} N m (best {tb:.3g} N m)")
     d, bound, cost = _eval(cfg, plan_of(level), rounding, SEARCH_BOXES)
     steps = [f"start: bound {bound:.2e}, ~{cost:.0f} instr"]
     while bound > tau_error:
