@@ -82,14 +82,23 @@ class PolySpec:
 
 
 def design_poly(name: str, what: str, f, lo: float, hi: float, parity: str, target: float,
-                max_deg: int = 21) -> PolySpec:
-    """Smallest-degree odd/even Chebyshev polynomial with dense max error <= target."""
-    xs = np.linspace(lo, hi, 20001)
+                max_deg: int = 21, d2: float | None = None) -> PolySpec:
+    """Smallest-degree odd/even Chebyshev polynomial with max error <= target.
+
+    The error is the maximum over 200001 equispaced points plus the interpolation remainder
+    h^2/8 max|e''| between them (e = p - f, |e''| <= sum |c_k| k (k-1) M^(k-2) + max|f''|;
+    d2 = max|f''| if known, else 1.5 x its dense maximum)."""
+    xs = np.linspace(lo, hi, 200001)
+    h = xs[1] - xs[0]
     fx = f(xs)
+    if d2 is None:
+        d2 = 1.5 * float(np.max(np.abs(np.diff(fx, 2)))) / h ** 2
+    m = max(abs(lo), abs(hi))
     start = 1 if parity == "odd" else 0
     for deg in range(start + 2, max_deg + 1, 2):
         coef = cheb_poly(f, lo, hi, deg, parity)
-        err = float(np.max(np.abs(poly_eval(coef, xs) - fx)))
+        p2 = sum(abs(c) * k * (k - 1) * m ** (k - 2) for k, c in enumerate(coef) if k >= 2)
+        err = float(np.max(np.abs(poly_eval(coef, xs) - fx))) + h * h / 8 * (p2 + d2)
         if err <= target:
             fl, fh = float(fx.min()), float(fx.max())
             return PolySpec(name, what, lo, hi, parity, tuple(float(c) for c in coef), err, fl, fh)

@@ -569,13 +569,13 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     psi_max = eb["theta"] + eb["phi"]
     psi = b.add(th, ph, "psi", doc="theta + phi")
     tgt = plan.poly
-    sp = approx.design_poly("sin_psi", "sin(theta+phi)", np.sin, -psi_max, psi_max, "odd", tgt)
-    cp = approx.design_poly("cos_psi", "cos(theta+phi)", np.cos, -psi_max, psi_max, "even", tgt)
-    st = approx.design_poly("sin_th", "sin(theta)", np.sin, -eb["theta"], eb["theta"], "odd", tgt)
+    sp = approx.design_poly("sin_psi", "sin(theta+phi)", np.sin, -psi_max, psi_max, "odd", tgt, d2=1.0)
+    cp = approx.design_poly("cos_psi", "cos(theta+phi)", np.cos, -psi_max, psi_max, "even", tgt, d2=1.0)
+    st = approx.design_poly("sin_th", "sin(theta)", np.sin, -eb["theta"], eb["theta"], "odd", tgt, d2=1.0)
     ratio = k.slope_ratio
     tdp = approx.design_poly("theta_d", "theta_d = asin(r (m_p+m_w)/(m_p l) sin(phi))",
                              lambda p: np.arcsin(ratio * np.sin(p)), -eb["phi"], eb["phi"], "odd", plan.theta_d)
-    sph = approx.design_poly("sin_ph", "sin(phi)", np.sin, -eb["phi"], eb["phi"], "odd", tgt)
+    sph = approx.design_poly("sin_ph", "sin(phi)", np.sin, -eb["phi"], eb["phi"], "odd", tgt, d2=1.0)
     polys += [sp, cp, st, tdp, sph]
     sps = b.poly(sp, psi, "sps", "sin(psi)")
     cps = b.poly(cp, psi, "cps", "cos(psi)")

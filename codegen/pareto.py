@@ -108,7 +108,12 @@ def run(cfg, budgets=BUDGETS, n: int = 200, quick: bool = False, loops: bool = T
         rows.append(row(cfg, "default", law_dir, tmp, raw, search, loops))
         print(_fmt(rows[-1]), file=out, flush=True)
         for e in budgets:
-            c = synthesize(cfg, e)
+            try:
+                c = synthesize(cfg, e)
+            except ValueError as exc:
+                rows.append({"label": f"{e:g}", "arith": "none", "why": str(exc)})
+                print(f"{e:>8g}: {exc}", file=out, flush=True)
+                continue
             law_dir = generate(cfg, tmp / f"e{e:g}", "fixed", proto=False, plan=c.plan)
             r = row(cfg, f"{e:g}", law_dir, tmp, raw, search, loops)
             r["plan"] = c.plan.describe()
@@ -136,6 +141,9 @@ def markdown(rows: list[dict]) -> str:
             "RAM B (static + stack) | stabilize max dx / dtheta | terrain max dx / dtheta |")
     lines = [head, "|" + " --- |" * 10]
     for r in rows:
+        if r["arith"] == "none":
+            lines.append(f"| {r['label']} | {r['why']} |" + " |" * 8)
+            continue
         if r["arith"] == "fixed":
             cells = [r["label"], f"{r['bound']:.2e}", f"{r['worst']:.2e}", f"{r['ratio']:.2f}",
                      f"{r['m3']:.1f} ({r['estimate']:.0f})"]

@@ -21,12 +21,12 @@ from codegen.numeric import Design, Plan, build_law
 
 LADDERS = {
     "poly": [2.0 ** -10, 2.0 ** -13, 2.0 ** -16, 2.0 ** -19, 2.0 ** -22],
-    "theta_d": [2.0 ** -14, 2.0 ** -17, 2.0 ** -20, 2.0 ** -23, 2.0 ** -25],
+    "theta_d": [2.0 ** -14, 2.0 ** -17, 2.0 ** -20, 2.0 ** -23, 2.0 ** -25, 2.0 ** -28],
     "pow_rel": [2.0 ** -8, 2.0 ** -12, 2.0 ** -16, 2.0 ** -20, 2.0 ** -24],
     "tanh": [2.0 ** -8, 2.0 ** -11, 2.0 ** -14, 2.0 ** -17, 2.0 ** -20],
     "newton": [False, True],
     "trunc": [True, False],
-    "slack": [8, 4, 2],
+    "slack": [8, 4, 2, 0],
 }
 SEARCH_BOXES = 60
 
@@ -109,16 +109,18 @@ def _synthesize(cfg, tau_error: float, rounding: str) -> Choice:
     while bound > tau_error:
         best = None
         for k in LADDERS:
-            if level[k] + 1 >= len(LADDERS[k]):
-                continue
-            lv = dict(level, **{k: level[k] + 1})
-            try:
-                dk, bk, ck = _eval(cfg, plan_of(lv), rounding, SEARCH_BOXES)
-            except ValueError:
-                continue
-            gain = (bound - bk) / max(ck - cost, 1.0)
-            if bk < bound and (best is None or gain > best[0]):
-                best = (gain, k, lv, dk, bk, ck)
+            # the next level of k that changes the bound (a plateau: the same degree twice)
+            for i in range(level[k] + 1, len(LADDERS[k])):
+                lv = dict(level, **{k: i})
+                try:
+                    dk, bk, ck = _eval(cfg, plan_of(lv), rounding, SEARCH_BOXES)
+                except ValueError:
+                    break
+                if bk < bound * (1 - 1e-6):
+                    gain = (bound - bk) / max(ck - cost, 1.0)
+                    if best is None or gain > best[0]:
+                        best = (gain, k, lv, dk, bk, ck)
+                    break
         if best is None:
             raise ValueError(f"no plan reaches a proven torque error of {tau_error:g} N m "
                              f"(best {bound:.3g} N m)")
