@@ -1,6 +1,7 @@
 """Instructions per control step of the generated law on Cortex-M3 / Cortex-M4F (unicorn).
 
     python3 -m codegen.bench [--config FILE] [--states random|paper-stabilize|paper-terrain] [-n N]
+                             [--tau-error E]
 
 Compiles uprise_law.c with arm-none-eabi-gcc -O2 (fixed-point and float32; float32 is
 soft-float on M3 and uses the FPU on M4F), links it bare-metal at 0x08000000, and runs
@@ -176,7 +177,7 @@ def states(cfg, kind: str, n: int, seed: int = 1) -> np.ndarray:
     return arr[idx]
 
 
-def run(cfg, kind: str = "random", n: int = 300, out=sys.stdout) -> dict:
+def run(cfg, kind: str = "random", n: int = 300, out=sys.stdout, tau_error: float | None = None) -> dict:
     from codegen.generate import generate
     from host.claw import load
     from host.controller import make_controller
@@ -187,7 +188,8 @@ def run(cfg, kind: str = "random", n: int = 300, out=sys.stdout) -> dict:
         tmp = Path(tmp)
         ref = make_controller(cfg, "tss")
         for arith in ("fixed", "float32"):
-            law_dir = generate(cfg, tmp / arith, arith, proto=False)
+            law_dir = generate(cfg, tmp / arith, arith, proto=False,
+                               tau_error=tau_error if arith == "fixed" else None)
             law = load(law_dir)
             raw = law.quantize(phys)
             tau_c, _ = law.step_batch(raw)
@@ -229,9 +231,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=None)
     ap.add_argument("--states", default="random", help="random | a scenario name (paper-stabilize, paper-terrain)")
     ap.add_argument("-n", type=int, default=300, help="number of states (default 300)")
+    ap.add_argument("--tau-error", type=float, default=None, help="bench the law synthesised for this budget (N m)")
     a = ap.parse_args(argv)
     try:
-        run(load_config(a.config), a.states, a.n)
+        run(load_config(a.config), a.states, a.n, tau_error=a.tau_error)
     except UserError as exc:
         print(f"codegen bench: {exc}", file=sys.stderr)
         return 2

@@ -232,15 +232,42 @@ def prove(d: Design, max_boxes: int = FINAL_BOXES, dims: tuple[str, ...] = SPLIT
     return Proof(bound=-negb, whole=whole, boxes=len(heap), worst_box=worst)
 
 
-if __name__ == "__main__":    # pragma: no cover - a quick look: python3 -m codegen.proof
-    import time
+def main(argv: list[str] | None = None) -> int:
+    """python3 -m codegen.proof [--config FILE] [--tau-error E] [--boxes N]: the numbers the
+    docs quote (|D| interval, approximations, bounds), regenerated."""
+    import argparse
 
-    from codegen.generate import design
+    from codegen.generate import choose, design
     from host.config import load_config
 
-    mp.prec = 53
-    t0 = time.time()
-    dd = design(load_config())
-    pr = prove(dd)
-    print(f"interval pass {dd.err_bound:.3e}, replay whole {pr.whole:.3e}, subdivided {pr.bound:.3e} "
-          f"({pr.boxes} boxes, {time.time() - t0:.1f} s); worst box {pr.worst_box}")
+    ap = argparse.ArgumentParser(prog="python3 -m codegen.proof", description=main.__doc__.splitlines()[0])
+    ap.add_argument("--config", default=None)
+    ap.add_argument("--tau-error", type=float, default=None)
+    ap.add_argument("--boxes", type=int, default=FINAL_BOXES)
+    a = ap.parse_args(argv)
+    cfg = load_config(a.config)
+    plan, _b = choose(cfg, tau_error=a.tau_error)
+    d = design(cfg, plan=plan)
+    nodes = {n.name: n for n in d.nodes}
+    dm = nodes.get("Dm", nodes["D"])
+    print(f"plan: {d.plan.describe()}")
+    print(f"|D| in [{min(abs(dm.lo), abs(dm.hi)):.4g}, {max(abs(dm.lo), abs(dm.hi)):.4g}] over the envelope "
+          f"(+-{dm.err:.2g} computed)")
+    for p in d.polys:
+        print(f"{p.what}: degree {p.degree} on [{p.lo:.6g}, {p.hi:.6g}], max error {p.approx_err:.2e}")
+    for p in d.pows:
+        print(f"|u|^({p.gamma_text}) {p.name}: {1 << p.seg_bits} segments, degree {p.degree}, "
+              f"max abs error {p.approx_err:.2e}")
+    if d.tanh is not None:
+        print(f"tanh: {d.tanh.nseg} segments of 2^-{d.tanh.w}, degree {d.tanh.degree}, max error {d.tanh.approx_err:.2e}")
+    if d.recip is not None:
+        print(f"1/|D|: {'udiv + Newton' if d.recip.newton else 'one udiv'}, relative error {d.recip.approx_err:.2e}")
+    pr = prove(d, a.boxes)
+    print(f"bound on |tau_C - tau_exact|: interval pass {d.err_bound:.3e} N m, replay over the whole envelope "
+          f"{pr.whole:.3e}, by subdivision ({pr.boxes} boxes) {pr.bound:.3e} N m")
+    print(f"worst box: " + ", ".join(f"{k} [{lo:.6g}, {hi:.6g}]" for k, (lo, hi) in pr.worst_box.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -218,3 +218,15 @@ def test_comments_agree_with_signal_table(law):
         tq, tlo, thi, terr = rows[name]
         assert (float(lo), float(hi), float(err)) == (float(tlo), float(thi), float(terr)), name
     assert "|e3|" in text and "m2 = (e3 < 0" in text
+
+
+@pytest.mark.parametrize("pq", [(9, 5), (13, 9)])
+def test_other_exponents_worst_within_bound(pq):
+    """rho < 1 (the floored negative power, the sign of sig(e)^rho): the targeted search stays
+    within the proof."""
+    p, q = pq
+    c = load_config().replace(controller={"p1": p, "q1": q, "p2": p, "q2": q})
+    lw = load(c)
+    w = worst_case(lw, c, **QUICK)
+    print(f"\nrho = {q}/{p}: worst found {w.err:.3e}, bound {lw.error_bound:.3e}, ratio {lw.error_bound / w.err:.2f}")
+    assert w.err <= lw.error_bound
