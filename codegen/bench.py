@@ -177,12 +177,15 @@ def states(cfg, kind: str, n: int, seed: int = 1) -> np.ndarray:
     return arr[idx]
 
 
-def run(cfg, kind: str = "random", n: int = 300, out=sys.stdout, tau_error: float | None = None) -> dict:
+def run(cfg, kind: str = "random", n: int = 300, out=sys.stdout, tau_error: float | None = None,
+        search: bool = True) -> dict:
+    """Instruction counts and accuracy; search: also the targeted worst case of the fixed law."""
     from codegen.generate import generate
     from host.claw import load
     from host.controller import make_controller
 
     phys = states(cfg, kind, n)
+    worst = None
     results: dict = {"states": kind, "n": len(phys), "rows": {}}
     with tempfile.TemporaryDirectory(prefix="uprise-bench-") as tmp:
         tmp = Path(tmp)
@@ -195,6 +198,11 @@ def run(cfg, kind: str = "random", n: int = 300, out=sys.stdout, tau_error: floa
             tau_c, _ = law.step_batch(raw)
             tau_ref = ref.torque(*law.dequantize(raw).T)
             acc = float(np.max(np.abs(law.dequantize_tau(tau_c) - tau_ref)))
+            if arith == "fixed" and search:
+                from codegen.search import worst_case
+
+                worst = worst_case(law, cfg)
+                results["bound"] = law.error_bound
             for cpu in ("m3", "m4f"):
                 obj = compile_object(law_dir, cpu, tmp / f"{arith}-{cpu}.o")
                 elf = link_elf(obj, cpu, tmp / f"{arith}-{cpu}.elf")
@@ -218,6 +226,10 @@ def run(cfg, kind: str = "random", n: int = 300, out=sys.stdout, tau_error: floa
     for (arith, cpu), r in rows.items():
         print(f"{arith:<10}{cpu:<6}{r['mean']:8.1f}{r['min']:7d}{r['max']:7d}{r['mean'] / base:12.2f}x"
               f"{r['size']['text']:9d}{r['acc']:16.2e}", file=out)
+    if worst is not None:
+        print(f"fixed: worst |dtau| found by the targeted search (codegen.search, {worst.evaluated} evaluations) "
+              f"{worst.err:.3e} N m, proven bound {results['bound']:.3e}, ratio {results['bound'] / worst.err:.2f}",
+              file=out)
     soft = rows[("float32", "m3")]["mean"]
     print(f"float32 soft-float / fixed on M3: {soft / base:.1f}x fewer instructions for fixed point", file=out)
     print(f"fixed-point objects reference float helpers: {rows[('fixed', 'm3')]['float_refs'] or 'none'}", file=out)

@@ -202,7 +202,9 @@ class Builder:
             n.q = q
         ea, ra = self._align(a, q)
         eb, rb = self._align(b, q)
-        n.err += ra + rb
+        # re-read the operands' errors: folding a pending product fixes its constant's format
+        # and adds that quantisation error to the product (< 1/4 LSB of this sum: in the margin)
+        n.err = a.err + b.err + ra + rb
         n.op, n.args, n.rnd = ("sub" if sub else "add"), (a, b), ra + rb
         if sat:
             self.saturating.append(n.name)

@@ -7,15 +7,15 @@
  * tau = -N / D with every common 1/det cancelled (docs/fixed-point.md):
  *   N = k1 F1 + k2 F2 + det (k1 A1 + k2 A2 + eta tanh(S) + eps S),  D = k1 G1 + k2 G2
  * Approximations (worst case over the envelope, dense check against numpy):
- *   sin(theta+phi): odd/even polynomial degree 9 on [-1.35, 1.35], max error 1.27e-09
- *   cos(theta+phi): odd/even polynomial degree 8 on [-1.35, 1.35], max error 2.07e-08
- *   sin(theta): odd/even polynomial degree 7 on [-1, 1], max error 2.09e-08
+ *   sin(theta+phi): odd/even polynomial degree 9 on [-1.35, 1.35], max error 1.34e-09
+ *   cos(theta+phi): odd/even polynomial degree 8 on [-1.35, 1.35], max error 2.08e-08
+ *   sin(theta): odd/even polynomial degree 7 on [-1, 1], max error 2.10e-08
  *   theta_d = asin(r (m_p+m_w)/(m_p l) sin(phi)): odd/even polynomial degree 7 on [-0.35, 0.35], max error 2.51e-08
  *   sin(phi): odd/even polynomial degree 5 on [-0.35, 0.35], max error 3.97e-09
  *   |u|^(4/9) (uprise_pow1d): 64 segments, degree 2, u in [3.72529e-09, 4], max abs error 2.79e-08 (relative 8.2e-06)
  *   |u|^(4/9) (uprise_pow2d): 64 segments, degree 2, u in [1.86265e-09, 1.42856], max abs error 2.17e-08 (relative 1.1e-05)
  *   tanh: 128 segments of 2^-4, degree 3, max error 2.26e-07
- *   1/|D|: 32-bit udiv + one Newton step, relative error 1.21e-08
+ *   1/|D|: 32-bit udiv + one Newton step, relative error 1.18e-08
  *
  * Every signal: name, Q (fraction bits of the int32 container), interval of the exact value
  * over the envelope, bound on |computed - exact|.
@@ -28,7 +28,7 @@
  *   e1n      Q28  [-4, +4]  +-0
  *   psi      Q30  [-1.35, +1.35]  +-9.3e-10
  *   x2_psi   Q28  [+0, +1.8225]  +-6.2e-09
- *   sps_p3   Q42  [-0.000198235, -0.000193417]  +-3.2e-13
+ *   sps_p3   Q42  [-0.000198235, -0.000193417]  +-3.3e-13
  *   sps_p2   Q37  [+0.00797193, +0.00833322]  +-1.2e-11
  *   sps_p1   Q33  [-0.166667, -0.151479]  +-2e-10
  *   sps_p0   Q29  [+0.69625, +1]  +-4.2e-09
@@ -37,22 +37,22 @@
  *   cps_p1   Q31  [-0.5, -0.424064]  +-1e-09
  *   cps      Q29  [+0.219007, +1]  +-2.8e-08
  *   x2_th    Q30  [+0, +1]  +-9.3e-10
- *   sth_p2   Q34  [+0.00813697, +0.00832994]  +-6.2e-11
- *   sth_p1   Q32  [-0.166666, -0.158336]  +-3.5e-10
+ *   sth_p2   Q34  [+0.00813697, +0.00832994]  +-6.9e-11
+ *   sth_p1   Q32  [-0.166666, -0.158336]  +-3.6e-10
  *   sth_p0   Q30  [+0.833334, +1]  +-1.7e-09
  *   x2_ph    Q34  [+0, +0.1225]  +-5.8e-11
- *   sphi_p1  Q28  [-0.166665, -0.165649]  +-4.4e-09
- *   sphi_p0  Q30  [+0.979584, +1]  +-1.7e-09
- *   thd_p2   Q26  [+0.0571696, +0.0630972]  +-1.6e-08
- *   thd_p1   Q28  [+0.0946999, +0.102429]  +-5.8e-09
+ *   sphi_p1  Q28  [-0.166665, -0.165649]  +-5.3e-09
+ *   sphi_p0  Q30  [+0.979584, +1]  +-1.8e-09
+ *   thd_p2   Q26  [+0.0571696, +0.0630972]  +-1.7e-08
+ *   thd_p1   Q28  [+0.0946999, +0.102429]  +-5.9e-09
  *   thd_p0   Q30  [+1.21192, +1.22447]  +-1.9e-09
  *   e3       Q29  [-1.42856, +1.42856]  +-2.8e-08
  *   sl1      Q25  [-18, +18]  +-6e-08
  *   m1       Q28  [+0, +4]  +-0
  *   u1       Q28  [+0, +1.85175]  +-2.8e-08
  *   sig1     Q28  [-7.407, +7.407]  +-1.2e-07
- *   s1       Q26  [-18.1111, +18.1111]  +-7.6e-08
- *   gn1      Q29  [+2.5, +2.54012]  +-2.5e-09
+ *   s1       Q26  [-18.1111, +18.1111]  +-7.9e-08
+ *   gn1      Q29  [+2.5, +2.54012]  +-2.6e-09
  *   A1x      Q24  [-24.321, +24.321]  +-1.4e-07
  *   sl2      Q25  [-16.5714, +16.5714]  +-2.3e-07
  *   m2       Q29  [+0, +1.42856]  +-2.8e-08
@@ -60,14 +60,14 @@
  *   sig2     Q30  [-1.67396, +1.67396]  +-7.9e-08
  *   s2       Q26  [-16.5965, +16.5965]  +-2.4e-07
  *   gn2      Q28  [+6, +6.02539]  +-9.5e-06
- *   S        Q20  [-357.678, +357.678]  +-3.9e-06
+ *   S        Q20  [-357.678, +357.678]  +-4e-06
  *   tS       Q30  [-1, +1]  +-4.2e-06
  *   W        Q22  [-360.678, +360.678]  +-1.7e-05
  *   sps      Q30  [-0.975723, +0.975723]  +-8.8e-09
  *   td2      Q24  [+0, +64]  +-6e-08
  *   spt      Q25  [-62.4463, +62.4463]  +-6.5e-07
  *   sphi     Q32  [-0.342898, +0.342898]  +-4.8e-09
- *   R1       Q26  [-23.5882, +23.5882]  +-3.1e-07
+ *   R1       Q26  [-23.5882, +23.5882]  +-3.2e-07
  *   sth      Q30  [-0.841471, +0.841471]  +-2.4e-08
  *   b        Q33  [+0.0455534, +0.208]  +-5.9e-09
  *   K1       Q30  [+0.29468, +0.78202]  +-1.9e-08
@@ -79,9 +79,9 @@
  *   R2       Q30  [-1.717, +1.717]  +-5.1e-08
  *   F        Q24  [-37.3719, +37.3719]  +-1.6e-06
  *   N        Q22  [-230.697, +230.697]  +-5.7e-05
- *   D        Q28  [-4.57725, -1.24709]  +-1.2e-07
- *   Dm       Q28  [+1.24709, +4.57725]  +-1.2e-07
- *   R        Q31  [+0.218472, +0.801864]  +-9e-08
+ *   D        Q28  [-4.57725, -1.24709]  +-1.3e-07
+ *   Dm       Q28  [+1.24709, +4.57725]  +-1.3e-07
+ *   R        Q31  [+0.218472, +0.801864]  +-9.1e-08
  */
 #include "uprise_law.h"
 #include "uprise_fix.h"
@@ -426,7 +426,7 @@ static int32_t uprise_tanh(int32_t s)
     return s < 0 ? -y : y;
 }
 
-/* 1/d, d in Q28 within [334764351, 1228696225] (proven), result Q31:
+/* 1/d, d in Q28 within [334764350, 1228696225] (proven), result Q31:
  * y0 = 2^31 / (d >> 15) (one 32-bit division), one Newton-Raphson step y0 (2 - d y0). */
 static int32_t uprise_recip(int32_t d)
 {
@@ -435,7 +435,7 @@ static int32_t uprise_recip(int32_t d)
     int32_t two_m;
     int64_t e;
     if (d16 == 0u) {
-        d16 = 1u;                          /* unreachable (d >= 334764351): guards the division */
+        d16 = 1u;                          /* unreachable (d >= 334764350): guards the division */
     }
     y0 = (int32_t)((0x80000000u / d16) << 13u);
     e = ((int64_t)d * (int64_t)y0 + ((int64_t)1 << 29)) >> 30;
@@ -517,7 +517,7 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out)
         const int32_t e1n = uq_shl(e1, 8u);  /* e1 in its best format  [-4, 4] +-0 Q28 */
         const int32_t psi = uq_shl(th, 1u) + (ph >> 1);  /* theta + phi  [-1.35, 1.35] +-9.3e-10 Q30 */
         const int32_t x2_psi = uq_mul_hi(psi, psi);  /* [0, 1.8225] +-6.2e-09 Q28 */
-        const int32_t sps_p3 = INT32_C(-871847511) + uq_mul_hi(x2_psi, INT32_C(186035966));  /* [-0.000198235, -0.000193417] +-3.2e-13 Q42 */
+        const int32_t sps_p3 = INT32_C(-871847511) + uq_mul_hi(x2_psi, INT32_C(186035966));  /* [-0.000198235, -0.000193417] +-3.3e-13 Q42 */
         const int32_t sps_p2 = INT32_C(1145308774) + uq_mul_t(x2_psi, sps_p3, 33u);  /* [0.00797193, 0.00833322] +-1.2e-11 Q37 */
         const int32_t sps_p1 = INT32_C(-1431655540) + uq_mul_hi(x2_psi, sps_p2);  /* [-0.166667, -0.151479] +-2e-10 Q33 */
         const int32_t sps_p0 = INT32_C(536870911) + uq_mul_hi(x2_psi, sps_p1);  /* [0.69625, 1] +-4.2e-09 Q29 */
@@ -526,22 +526,22 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out)
         const int32_t cps_p1 = INT32_C(-1073741601) + uq_mul_hi(x2_psi, cps_p2);  /* [-0.5, -0.424064] +-1e-09 Q31 */
         const int32_t cps = INT32_C(536870912) + uq_mul_t(x2_psi, cps_p1, 30u);  /* cos(psi)  [0.219007, 1] +-2.8e-08 Q29 */
         const int32_t x2_th = uq_mul_t(th, th, 28u);  /* [0, 1] +-9.3e-10 Q30 */
-        const int32_t sth_p2 = INT32_C(143107358) + uq_mul_hi(x2_th, INT32_C(-13260771));  /* [0.00813697, 0.00832994] +-6.2e-11 Q34 */
-        const int32_t sth_p1 = INT32_C(-715824976) + uq_mul_hi(x2_th, sth_p2);  /* [-0.166666, -0.158336] +-3.5e-10 Q32 */
+        const int32_t sth_p2 = INT32_C(143107358) + uq_mul_hi(x2_th, INT32_C(-13260771));  /* [0.00813697, 0.00832994] +-6.9e-11 Q34 */
+        const int32_t sth_p1 = INT32_C(-715824976) + uq_mul_hi(x2_th, sth_p2);  /* [-0.166666, -0.158336] +-3.6e-10 Q32 */
         const int32_t sth_p0 = INT32_C(1073741801) + uq_mul_hi(x2_th, sth_p1);  /* [0.833334, 1] +-1.7e-09 Q30 */
         const int32_t x2_ph = uq_mul_t(ph, ph, 28u);  /* [0, 0.1225] +-5.8e-11 Q34 */
-        const int32_t sphi_p1 = INT32_C(-44738794) + uq_mul_hi(x2_ph, INT32_C(556799));  /* [-0.166665, -0.165649] +-4.4e-09 Q28 */
-        const int32_t sphi_p0 = INT32_C(1073741812) + uq_mul_hi(x2_ph, sphi_p1);  /* [0.979584, 1] +-1.7e-09 Q30 */
-        const int32_t thd_p2 = INT32_C(3836586) + uq_mul_hi(x2_ph, INT32_C(811822));  /* [0.0571696, 0.0630972] +-1.6e-08 Q26 */
-        const int32_t thd_p1 = INT32_C(25420800) + uq_mul_hi(x2_ph, thd_p2);  /* [0.0946999, 0.102429] +-5.8e-09 Q28 */
+        const int32_t sphi_p1 = INT32_C(-44738794) + uq_mul_hi(x2_ph, INT32_C(556799));  /* [-0.166665, -0.165649] +-5.3e-09 Q28 */
+        const int32_t sphi_p0 = INT32_C(1073741812) + uq_mul_hi(x2_ph, sphi_p1);  /* [0.979584, 1] +-1.8e-09 Q30 */
+        const int32_t thd_p2 = INT32_C(3836586) + uq_mul_hi(x2_ph, INT32_C(811822));  /* [0.0571696, 0.0630972] +-1.7e-08 Q26 */
+        const int32_t thd_p1 = INT32_C(25420800) + uq_mul_hi(x2_ph, thd_p2);  /* [0.0946999, 0.102429] +-5.9e-09 Q28 */
         const int32_t thd_p0 = INT32_C(1301292426) + uq_mul_hi(x2_ph, thd_p1);  /* [1.21192, 1.22447] +-1.9e-09 Q30 */
         const int32_t e3 = th - uq_mul_hi(ph, thd_p0);  /* theta - theta_d  [-1.42856, 1.42856] +-2.8e-08 Q29 */
         const int32_t sl1 = (e2 >> 2) + uq_mul_hi(e1n, INT32_C(1342177280));  /* [-18, 18] +-6e-08 Q25 */
         const int32_t m1 = (e1n < 0 ? -e1n : e1n);  /* |e1|  [0, 4] +-0 Q28 */
         const int32_t u1 = uprise_pow1d(m1);  /* |.|^(4/9)  [0, 1.85175] +-2.8e-08 Q28 */
         const int32_t sig1 = uq_mul_t(e1n, u1, 28u);  /* sig(e1)^rho1 = e1 |e1|^(rho1-1)  [-7.407, 7.407] +-1.2e-07 Q28 */
-        const int32_t s1 = uq_shl(sl1, 1u) + uq_mul_hi(sig1, INT32_C(16106127));  /* s1  [-18.1111, 18.1111] +-7.6e-08 Q26 */
-        const int32_t gn1 = INT32_C(1342177280) + uq_mul_hi(u1, INT32_C(186115249));  /* [2.5, 2.54012] +-2.5e-09 Q29 */
+        const int32_t s1 = uq_shl(sl1, 1u) + uq_mul_hi(sig1, INT32_C(16106127));  /* s1  [-18.1111, 18.1111] +-7.9e-08 Q26 */
+        const int32_t gn1 = INT32_C(1342177280) + uq_mul_hi(u1, INT32_C(186115249));  /* [2.5, 2.54012] +-2.6e-09 Q29 */
         const int32_t A1x = uq_mul_hi(e2, gn1) - (xdd >> 3);  /* A1 - xddot_d  [-24.321, 24.321] +-1.4e-07 Q24 */
         const int32_t sl2 = (e4 >> 1) + uq_mul_hi(e3, INT32_C(1610612736));  /* [-16.5714, 16.5714] +-2.3e-07 Q25 */
         const int32_t m2 = (e3 < 0 ? -e3 : e3);  /* |e3|  [0, 1.42856] +-2.8e-08 Q29 */
@@ -549,14 +549,14 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out)
         const int32_t sig2 = uq_mul_t(e3, u2, 27u);  /* sig(e3)^rho2 = e3 |e3|^(rho2-1)  [-1.67396, 1.67396] +-7.9e-08 Q30 */
         const int32_t s2 = uq_shl(sl2, 1u) + uq_mul_hi(sig2, INT32_C(4026532));  /* s2  [-16.5965, 16.5965] +-2.4e-07 Q26 */
         const int32_t gn2 = INT32_C(1610612736) + uq_mul_hi(u2, INT32_C(93057625));  /* [6, 6.02539] +-9.5e-06 Q28 */
-        const int32_t S = uq_mul_hi(s1, INT32_C(1140850688)) + uq_mul_hi(s2, INT32_C(201326592));  /* S = k1 s1 + k2 s2  [-357.678, 357.678] +-3.9e-06 Q20 */
+        const int32_t S = uq_mul_hi(s1, INT32_C(1140850688)) + uq_mul_hi(s2, INT32_C(201326592));  /* S = k1 s1 + k2 s2  [-357.678, 357.678] +-4e-06 Q20 */
         const int32_t tS = uprise_tanh(S);  /* tanh(S)  [-1, 1] +-4.2e-06 Q30 */
         const int32_t W = uq_mul_hi(tS, INT32_C(50331648)) + uq_mul_t(S, INT32_C(1073741824), 28u);  /* eta tanh(S) + eps S  [-360.678, 360.678] +-1.7e-05 Q22 */
         const int32_t sps = uq_mul_t(psi, sps_p0, 29u);  /* sin(psi)  [-0.975723, 0.975723] +-8.8e-09 Q30 */
         const int32_t td2 = uq_mul_t(e4, e4, 28u);  /* thetadot^2  [0, 64] +-6e-08 Q24 */
         const int32_t spt = uq_mul_t(sps, td2, 29u);  /* [-62.4463, 62.4463] +-6.5e-07 Q25 */
         const int32_t sphi = uq_mul_t(ph, sphi_p0, 29u);  /* sin(phi)  [-0.342898, 0.342898] +-4.8e-09 Q32 */
-        const int32_t R1 = uq_mul_hi(spt, INT32_C(1786706395)) - uq_mul_hi(sphi, INT32_C(2074422899));  /* m_p l sin(psi) thd^2 - g (m_p+m_w) sin(phi)  [-23.5882, 23.5882] +-3.1e-07 Q26 */
+        const int32_t R1 = uq_mul_hi(spt, INT32_C(1786706395)) - uq_mul_hi(sphi, INT32_C(2074422899));  /* m_p l sin(psi) thd^2 - g (m_p+m_w) sin(phi)  [-23.5882, 23.5882] +-3.2e-07 Q26 */
         const int32_t sth = uq_mul_t(th, sth_p0, 29u);  /* sin(theta)  [-0.841471, 0.841471] +-2.4e-08 Q30 */
         const int32_t b = uq_mul_t(cps, INT32_C(1786706395), 29u);  /* b = m_p l cos(psi)  [0.0455534, 0.208] +-5.9e-09 Q33 */
         const int32_t K1 = INT32_C(986425139) - uq_mul_hi(b, INT32_C(1610612736));  /* k1 c - k2 b  [0.29468, 0.78202] +-1.9e-08 Q30 */
@@ -568,9 +568,9 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out)
         const int32_t R2 = uq_mul_t(sth, INT32_C(1095474359), 29u);  /* m_p g l sin(theta)  [-1.717, 1.717] +-5.1e-08 Q30 */
         const int32_t F = uq_mul_hi(R1, K1) + uq_mul_t(R2, K2, 33u);  /* [-37.3719, 37.3719] +-1.6e-06 Q24 */
         const int32_t N = (F >> 2) + uq_mul_hi(det, kAW);  /* N = k1 F1 + k2 F2 + det (k1 A1 + k2 A2 + W);  tau = -N / D  [-230.697, 230.697] +-5.7e-05 Q22 */
-        const int32_t D = INT32_C(-84087407) + uq_mul_t(cps, INT32_C(-1144608784), 29u);  /* D = k1 G1 + k2 G2 = det (k1 g1 + k2 g2)  [-4.57725, -1.24709] +-1.2e-07 Q28 */
-        const int32_t Dm = -D;  /* |D|  [1.24709, 4.57725] +-1.2e-07 Q28 */
-        const int32_t R = uprise_recip(Dm);  /* 1/|D| (Newton-Raphson)  [0.218472, 0.801864] +-9e-08 Q31 */
+        const int32_t D = INT32_C(-84087407) + uq_mul_t(cps, INT32_C(-1144608784), 29u);  /* D = k1 G1 + k2 G2 = det (k1 g1 + k2 g2)  [-4.57725, -1.24709] +-1.3e-07 Q28 */
+        const int32_t Dm = -D;  /* |D|  [1.24709, 4.57725] +-1.3e-07 Q28 */
+        const int32_t R = uprise_recip(Dm);  /* 1/|D| (Newton-Raphson)  [0.218472, 0.801864] +-9.1e-08 Q31 */
         const int64_t p = (int64_t)N * (int64_t)R;   /* Q53 */
         int64_t t = (p + ((int64_t)1 << 26) + (p >> 63)) >> 27;   /* Q26 */
         if (t > 805306368) {

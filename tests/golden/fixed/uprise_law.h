@@ -27,7 +27,7 @@
  *                          in this law: every intermediate is proven to fit)
  * Accuracy inside the envelope: |tau - tau_exact| <= 1.56e-05 N m (proven bound, both
  * clipped to the limit; tau_exact = the float64 reference of host/controller.py at the same raw
- * inputs): interval pass 5.03e-05, sharpened by subdivision (codegen/proof.py).
+ * inputs): interval pass 5.04e-05, sharpened by subdivision (codegen/proof.py).
  */
 #ifndef UPRISE_LAW_H
 #define UPRISE_LAW_H

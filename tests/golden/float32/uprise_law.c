@@ -7,9 +7,9 @@
  * tau = -N / D with every common 1/det cancelled (docs/fixed-point.md):
  *   N = k1 F1 + k2 F2 + det (k1 A1 + k2 A2 + eta tanh(S) + eps S),  D = k1 G1 + k2 G2
  * Approximations (worst case over the envelope, dense check against numpy):
- *   sin(theta+phi): odd/even polynomial degree 9 on [-1.35, 1.35], max error 1.27e-09
- *   cos(theta+phi): odd/even polynomial degree 8 on [-1.35, 1.35], max error 2.07e-08
- *   sin(theta): odd/even polynomial degree 7 on [-1, 1], max error 2.09e-08
+ *   sin(theta+phi): odd/even polynomial degree 9 on [-1.35, 1.35], max error 1.34e-09
+ *   cos(theta+phi): odd/even polynomial degree 8 on [-1.35, 1.35], max error 2.08e-08
+ *   sin(theta): odd/even polynomial degree 7 on [-1, 1], max error 2.10e-08
  *   theta_d = asin(r (m_p+m_w)/(m_p l) sin(phi)): odd/even polynomial degree 7 on [-0.35, 0.35], max error 2.51e-08
  *   sin(phi): odd/even polynomial degree 5 on [-0.35, 0.35], max error 3.97e-09
  *   |u|^(4/9) (uprise_pow1d): 16 segments, degree 3
