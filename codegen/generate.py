@@ -158,7 +158,9 @@ def render(cfg, arith: str = "fixed", rounding: str = "nearest", plan=None,
     if d.arith == "fixed":
         from codegen.proof import FINAL_BOXES, prove
 
-        d.proof_bound = prove(d, FINAL_BOXES).bound
+        pr = prove(d, FINAL_BOXES)
+        d.proof_bound = pr.bound
+        d.proof_box = {k: list(pr.worst_box[k]) for k in ("th", "ph")}
     ctx = _context(cfg, d)
     env = _env()
     files = {"uprise_law.h": env.get_template("uprise_law.h.j2").render(**ctx),
@@ -186,6 +188,7 @@ def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> di
                      "tau": "to nearest, ties away from zero"},
         "error_bound_tau": (d.proof_bound if d.arith == "fixed" else None),
         "error_bound_interval": (d.err_bound if d.arith == "fixed" else None),
+        "proof_worst_box": (d.proof_box if d.arith == "fixed" else None),   # (theta, phi) of the largest bound
         "plan": (d.plan.as_dict() if d.arith == "fixed" and d.plan else None),
         "saturating_ops": list(d.saturating),
         "probes": [{"index": i, "name": name, "kind": kind, "q_in": qi, "q_out": qo}

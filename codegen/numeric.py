@@ -20,6 +20,7 @@ libm) and the interval pass is only used to choose the polynomial domains.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -457,6 +458,7 @@ class Design:
     out_nodes: tuple = ()                           # (N, R): tau = -+ N R
     limit: float = 0.0
     proof_bound: float = float("nan")               # codegen.proof: the bound by subdivision (N m)
+    proof_box: dict = field(default_factory=dict)   # its worst box in (theta, phi)
 
     @property
     def qformats(self) -> dict[str, int]:
@@ -540,6 +542,8 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     eb = {n: env_raw[n] / 2.0 ** qin[n] for n in WIRE}
     eb["x_err"] = x_err_raw / 2.0 ** qin["x"]
     plan = plan or Plan()
+    if rounding == "symmetric" and plan.trunc:
+        plan = dataclasses.replace(plan, trunc=False)      # symmetric rounding is never a floor
     b = Builder(arith, rounding=rounding, trunc=plan.trunc, slack=plan.slack)
     fx = b.fixed
     polys: list[approx.PolySpec] = []

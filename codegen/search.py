@@ -5,7 +5,11 @@ Uniform sampling misses the worst case: it sits where e3 = theta - theta_d(phi) 
 (1) a grid in phi (edges included) with theta at the raw values around theta_d(phi), so
     that the computed e3 is 0 or a few LSB, every other input at its extremes;
 (2) the corners and edges of the envelope;
-(3) uniform random states;
+(3) on the edges of (theta, phi) (and at ``centers``, e.g. the proof's worst box), thetadot
+    solved so that the switching variable S = k1 s1 + k2 s2 sweeps tanh's whole non-saturated
+    range (its approximation error is realised only there, while det/|D| is worst at the
+    edges);
+(4) uniform random states;
 then refines the best seeds by a gradient-free local search (random coordinate moves of
 shrinking size on the raw integers, accepted when the error grows). Used by
 ``python -m codegen.pareto`` (large) and tests/test_fixed_law.py (bounded).
@@ -47,7 +51,7 @@ def _clip_env(law, raw: np.ndarray) -> np.ndarray:
     return raw
 
 
-def seeds(law, cfg, n_phi: int = 64, n_random: int = 2000, seed: int = 1) -> np.ndarray:
+def seeds(law, cfg, n_phi: int = 64, n_random: int = 2000, seed: int = 1, centers=None) -> np.ndarray:
     from host.model import Coeffs
 
     e = law.envelope_raw
@@ -71,20 +75,58 @@ def seeds(law, cfg, n_phi: int = 64, n_random: int = 2000, seed: int = 1) -> np.
         sx, sxd, sth, std, sxdd, sph = signs
         rows.append([sx * e["x_err"], sxd * e["xdot"], sth * e["theta"], std * e["thetadot"], 0,
                      -sxd * e["xdot"], sxdd * e["xddot_d"], sph * e["phi"]])
+    rows += _s_sweep(law, cfg, rng, n_phi, centers)
     lim = np.array([e[n] for n in ORDER], dtype=np.int64)
     rnd = (rng.uniform(-1, 1, (n_random, 8)) * lim).astype(np.int64)
     return _clip_env(law, np.concatenate([np.array(rows, dtype=np.int64), rnd]))
 
 
+def _s_sweep(law, cfg, rng, n_phi: int, centers) -> list[list[int]]:
+    """States at chosen (theta, phi) whose S takes n_phi values in [-9, 9] (tanh saturates
+    beyond): thetadot from S = k1 s1 + k2 (thetadot + alpha2 e3 + beta2 sig(e3)^rho2)."""
+    from host.model import Coeffs
+
+    g = cfg.controller
+    e = law.envelope_raw
+    q = law.qformats
+    ratio = Coeffs.of(cfg.plant).slope_ratio
+    th_max, ph_max = e["theta"] * 2.0 ** -q["theta"], e["phi"] * 2.0 ** -q["phi"]
+    pts = [(t, p) for t in (-th_max, -0.5 * th_max, 0.0, 0.5 * th_max, th_max) for p in (-ph_max, 0.0, ph_max)]
+    pts += [tuple(c) for c in (centers or [])]
+    rows = []
+    for th, ph in pts:
+        e3 = th - np.arcsin(ratio * np.sin(ph))
+        for _ in range(4):
+            e1 = rng.uniform(-1, 1) * e["x_err"] * 2.0 ** -q["x"]
+            e2 = rng.uniform(-1, 1) * 2 * e["xdot"] * 2.0 ** -q["xdot"]
+            s1 = e2 + g.alpha1 * e1 + g.beta1 * np.sign(e1) * abs(e1) ** (g.q1 / g.p1)
+            base2 = g.alpha2 * e3 + g.beta2 * np.sign(e3) * abs(e3) ** (g.q2 / g.p2)
+            for st in np.linspace(-9, 9, n_phi):
+                td = (st - g.k1 * s1) / g.k2 - base2
+                if abs(td) * 2.0 ** q["thetadot"] > e["thetadot"]:
+                    continue
+                xd = float(rng.uniform(-0.5, 0.5)) * e["x"] * 2.0 ** -q["x"]
+                rows.append([int(round((xd + e1) * 2.0 ** q["x"])), int(round(e2 / 2 * 2.0 ** q["xdot"])),
+                             int(round(th * 2.0 ** q["theta"])), int(round(td * 2.0 ** q["thetadot"])),
+                             int(round(xd * 2.0 ** q["x"])), int(round(-e2 / 2 * 2.0 ** q["xdot"])),
+                             int(rng.integers(-e["xddot_d"], e["xddot_d"] + 1)), int(round(ph * 2.0 ** q["phi"]))])
+    return rows
+
+
 def worst_case(law, cfg, n_phi: int = 64, n_random: int = 2000, refine: int = 8, iters: int = 60,
-               batch: int = 256, seed: int = 1) -> Worst:
+               batch: int = 256, seed: int = 1, centers=None) -> Worst:
     """The largest |tau_C - tau_ref| found (tau_ref: the float64 reference at the same
     quantised inputs). Cost ~ seeds + refine * iters * batch law evaluations."""
     from host.controller import make_controller
 
+    if centers is None:
+        # the proof's worst box (manifest), where the bound is largest
+        box = (getattr(law, "manifest", None) or {}).get("proof_worst_box")
+        if box:
+            centers = [(0.5 * sum(box["th"]), 0.5 * sum(box["ph"]))]
     ref = make_controller(cfg, "tss")
     rng = np.random.default_rng(seed + 1)
-    raw = seeds(law, cfg, n_phi, n_random, seed)
+    raw = seeds(law, cfg, n_phi, n_random, seed, centers)
     err, _g, _w = _errors(law, ref, raw)
     count = len(raw)
     order = np.argsort(err)[::-1][:refine]

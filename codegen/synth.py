@@ -10,7 +10,7 @@ cheapest plan and, while the proven bound (codegen.proof) exceeds E, takes the s
 step with the best bound decrease per estimated instruction; the result is then proven
 with the full subdivision. The cost is a static estimate of Cortex-M3 instructions per
 step (``estimate``), calibrated against codegen/bench.py's unicorn counts (python -m
-codegen.pareto prints both).
+codegen.pareto prints both), plus 0.002 per byte of tables (flash as the secondary cost).
 """
 from __future__ import annotations
 
@@ -31,11 +31,13 @@ LADDERS = {
 SEARCH_BOXES = 60
 
 # Cortex-M3 instructions (arm-none-eabi-gcc 12.2 -O2): least squares on unicorn counts of
-# 15 plans (the default and 14 random ladder levels; residual within +-5 instructions), with
-# tanh's degree weight set by hand (collinear with the others in that sample). python -m
-# codegen.pareto prints the estimate beside the measured count.
-W = {"base": 80.2, "mul_hi": 2.86, "mul_round": 7.72, "mul_t": 4.63, "shr": 3.61, "shl": 6.81,
-     "pow_deg": 4.51, "tanh_deg": 3.0, "newton": 19.8}
+# 24 plans (the default, its rounding variant and 22 random ladder levels; 40 random states
+# each), features with a negative weight dropped (the shifts: collinear with the products),
+# tanh's degree weight set by hand (2.5: it was collinear too). Residual within +-12
+# instructions (3.7 %) on those plans; python -m codegen.pareto prints the estimate beside
+# the measured count.
+W = {"base": 175.35, "mul_hi": 1.97, "mul_round": 6.40, "mul_t": 3.28, "pow_deg": 3.99, "tanh_deg": 2.5,
+     "newton": 16.28}
 
 
 def features(d: Design) -> dict[str, float]:
@@ -45,8 +47,6 @@ def features(d: Design) -> dict[str, float]:
     f["mul_hi"] = len(re.findall(r"uq_mul_hi\(", text))
     f["mul_round"] = len(re.findall(r"uq_mul(_s)?\(", text))
     f["mul_t"] = len(re.findall(r"uq_mul_t\(", text))
-    f["shr"] = len(re.findall(r"uq_shr(_s)?\(", text)) + len(re.findall(r">> \d+\)", text))
-    f["shl"] = len(re.findall(r"uq_shl(64)?\(", text))
     f["pow_deg"] = sum(p.degree for p in d.pows)
     if d.tanh is not None:
         f["tanh_deg"] = float(d.tanh.degree)
@@ -59,6 +59,21 @@ def estimate(d: Design) -> float:
     """Static estimate of the Cortex-M3 instructions of one uprise_law_step."""
     f = features(d)
     return sum(W[k] * v for k, v in f.items())
+
+
+def table_bytes(d: Design) -> int:
+    """Flash of the helpers' tables (|e|^gamma coefficients and exponent tables, tanh)."""
+    n = sum(4 * ((1 << p.seg_bits) * (p.degree + 1) + len(p.tmant)) for p in d.pows)
+    if d.tanh is not None:
+        n += 4 * d.tanh.nseg * (d.tanh.degree + 1)
+    return n
+
+
+FLASH_WEIGHT = 0.002     # flash is secondary: 500 bytes of tables weigh as one instruction
+
+
+def cost(d: Design) -> float:
+    return estimate(d) + FLASH_WEIGHT * table_bytes(d)
 
 
 @dataclass
@@ -74,7 +89,7 @@ def _eval(cfg, plan: Plan, rounding: str, boxes: int) -> tuple[Design, float, fl
     from codegen.proof import prove
 
     d = build_law(cfg, "fixed", rounding, plan)
-    return d, prove(d, boxes).bound, estimate(d)
+    return d, prove(d, boxes).bound, cost(d)
 
 
 _CACHE: dict[tuple, Choice] = {}
