@@ -201,7 +201,8 @@ def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> di
                 for p in d.pows} if d.arith == "fixed" else {}),
             **({"tanh": {"segments": d.tanh.nseg, "degree": d.tanh.degree, "max_error": d.tanh.approx_err}}
                if d.tanh is not None and d.arith == "fixed" else {}),
-            **({"recip": {"relative_error": d.recip.approx_err}} if d.recip is not None else {}),
+            **({"recip": {"relative_error": d.recip.approx_err, "raw_min": d.recip.raw_min,
+                          "raw_max": d.recip.raw_max, "newton": d.recip.newton}} if d.recip is not None else {}),
         },
         "signals": ({n.name: {"q": n.q, "range": [n.lo, n.hi], "err": n.err} for n in d.nodes}
                     if d.arith == "fixed" else {}),

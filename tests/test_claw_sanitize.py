@@ -35,7 +35,7 @@ SCRIPT = textwrap.dedent("""
     for p in law.manifest["probes"]:
         a = law.manifest["approximations"].get(p["name"], {})
         lo, hi = a.get("raw_min", 0), a.get("raw_max", 2**31 - 1)
-        if p["kind"] == "recip":
+        if p["kind"] == "recip" and "raw_min" not in a:
             from codegen.generate import design
             r = design(cfg).recip
             lo, hi = r.raw_min, r.raw_max

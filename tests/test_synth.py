@@ -106,6 +106,15 @@ def test_proof_refines_and_covers(cfg):
     assert p.boxes == 40
 
 
+def test_budget_1e3_under_sanitizers(budget_law):
+    """The budget law's C (truncating products, the no-Newton reciprocal, the one-smull pow
+    tables) under -fsanitize=undefined,address, as tests/test_claw_sanitize.py runs the default."""
+    from test_claw_sanitize import _run
+
+    r = _run(budget_law.law_dir)
+    assert r.returncode == 0 and "SANITIZED-OK" in r.stdout, r.stderr[-3000:]
+
+
 def test_budget_1e3(budget_law, cfg):
     """1e-3 N m: proven, and the targeted search stays below the proof, tightness <= 3."""
     b = budget_law.error_bound
