@@ -239,3 +239,15 @@ def test_other_exponents_worst_within_bound(pq):
     w = worst_case(lw, c, **QUICK)
     print(f"\nrho = {q}/{p}: worst found {w.err:.3e}, bound {lw.error_bound:.3e}, ratio {lw.error_bound / w.err:.2f}")
     assert w.err <= lw.error_bound
+
+
+def test_budget_5e3(cfg, tmp_path):
+    """The loosest budget of the Pareto table: proven, and tight by the targeted search."""
+    from codegen.synth import synthesize
+
+    c = synthesize(cfg, 5e-3)
+    lw = load(generate(cfg, tmp_path / "e5e-3", "fixed", proto=False, plan=c.plan))
+    w = worst_case(lw, cfg, **QUICK)
+    print(f"\n5e-3 law: bound {lw.error_bound:.3e}, worst found {w.err:.3e}, ratio {lw.error_bound / w.err:.2f}")
+    assert lw.error_bound <= 5e-3
+    assert w.err <= lw.error_bound <= 3.0 * w.err
