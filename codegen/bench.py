@@ -1,6 +1,7 @@
 """Instructions per control step of the generated law on Cortex-M3 / Cortex-M4F (unicorn).
 
     python3 -m codegen.bench [--config FILE] [--states random|paper-stabilize|paper-terrain] [-n N]
+                             [--tau-error E]
 
 Compiles uprise_law.c with arm-none-eabi-gcc -O2 (fixed-point and float32; float32 is
 soft-float on M3 and uses the FPU on M4F), links it bare-metal at 0x08000000, and runs
@@ -141,6 +142,21 @@ class Counter:
         return self.count, tau, flags
 
 
+def count(law_dir: Path, cpu: str, raw: np.ndarray, work: Path, tau_check=None) -> dict:
+    """Compile law_dir's uprise_law.c for cpu, run it on raw states: instructions and sizes."""
+    obj = compile_object(law_dir, cpu, work / f"{law_dir.name}-{cpu}.o")
+    elf = link_elf(obj, cpu, work / f"{law_dir.name}-{cpu}.elf")
+    c = Counter(elf, cpu)
+    counts = []
+    for i, r in enumerate(raw):
+        k, tau, _fl = c.run(r)
+        if tau_check is not None and tau != int(tau_check[i]):
+            raise RuntimeError(f"{law_dir.name}/{cpu}: unicorn tau {tau} != host tau {int(tau_check[i])} at state {i}")
+        counts.append(k)
+    return {"mean": float(np.mean(counts)), "min": int(np.min(counts)), "max": int(np.max(counts)),
+            "size": size_of(obj), "float_refs": float_helper_refs(obj)}
+
+
 def states(cfg, kind: str, n: int, seed: int = 1) -> np.ndarray:
     """(n, 8) physical states: uniform random in the envelope, or rows of a scenario trace."""
     if kind == "random":
@@ -161,23 +177,32 @@ def states(cfg, kind: str, n: int, seed: int = 1) -> np.ndarray:
     return arr[idx]
 
 
-def run(cfg, kind: str = "random", n: int = 300, out=sys.stdout) -> dict:
+def run(cfg, kind: str = "random", n: int = 300, out=sys.stdout, tau_error: float | None = None,
+        search: bool = True) -> dict:
+    """Instruction counts and accuracy; search: also the targeted worst case of the fixed law."""
     from codegen.generate import generate
     from host.claw import load
     from host.controller import make_controller
 
     phys = states(cfg, kind, n)
+    worst = None
     results: dict = {"states": kind, "n": len(phys), "rows": {}}
     with tempfile.TemporaryDirectory(prefix="uprise-bench-") as tmp:
         tmp = Path(tmp)
         ref = make_controller(cfg, "tss")
         for arith in ("fixed", "float32"):
-            law_dir = generate(cfg, tmp / arith, arith, proto=False)
+            law_dir = generate(cfg, tmp / arith, arith, proto=False,
+                               tau_error=tau_error if arith == "fixed" else None)
             law = load(law_dir)
             raw = law.quantize(phys)
             tau_c, _ = law.step_batch(raw)
             tau_ref = ref.torque(*law.dequantize(raw).T)
             acc = float(np.max(np.abs(law.dequantize_tau(tau_c) - tau_ref)))
+            if arith == "fixed" and search:
+                from codegen.search import worst_case
+
+                worst = worst_case(law, cfg)
+                results["bound"] = law.error_bound
             for cpu in ("m3", "m4f"):
                 obj = compile_object(law_dir, cpu, tmp / f"{arith}-{cpu}.o")
                 elf = link_elf(obj, cpu, tmp / f"{arith}-{cpu}.elf")
@@ -201,6 +226,10 @@ def run(cfg, kind: str = "random", n: int = 300, out=sys.stdout) -> dict:
     for (arith, cpu), r in rows.items():
         print(f"{arith:<10}{cpu:<6}{r['mean']:8.1f}{r['min']:7d}{r['max']:7d}{r['mean'] / base:12.2f}x"
               f"{r['size']['text']:9d}{r['acc']:16.2e}", file=out)
+    if worst is not None:
+        print(f"fixed: worst |dtau| found by the targeted search (codegen.search, {worst.evaluated} evaluations) "
+              f"{worst.err:.3e} N m, proven bound {results['bound']:.3e}, ratio {results['bound'] / worst.err:.2f}",
+              file=out)
     soft = rows[("float32", "m3")]["mean"]
     print(f"float32 soft-float / fixed on M3: {soft / base:.1f}x fewer instructions for fixed point", file=out)
     print(f"fixed-point objects reference float helpers: {rows[('fixed', 'm3')]['float_refs'] or 'none'}", file=out)
@@ -214,9 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=None)
     ap.add_argument("--states", default="random", help="random | a scenario name (paper-stabilize, paper-terrain)")
     ap.add_argument("-n", type=int, default=300, help="number of states (default 300)")
+    ap.add_argument("--tau-error", type=float, default=None, help="bench the law synthesised for this budget (N m)")
     a = ap.parse_args(argv)
     try:
-        run(load_config(a.config), a.states, a.n)
+        run(load_config(a.config), a.states, a.n, tau_error=a.tau_error)
     except UserError as exc:
         print(f"codegen bench: {exc}", file=sys.stderr)
         return 2

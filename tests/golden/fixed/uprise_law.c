@@ -7,15 +7,15 @@
  * tau = -N / D with every common 1/det cancelled (docs/fixed-point.md):
  *   N = k1 F1 + k2 F2 + det (k1 A1 + k2 A2 + eta tanh(S) + eps S),  D = k1 G1 + k2 G2
  * Approximations (worst case over the envelope, dense check against numpy):
- *   sin(theta+phi): odd/even polynomial degree 9 on [-1.35, 1.35], max error 1.27e-09
- *   cos(theta+phi): odd/even polynomial degree 8 on [-1.35, 1.35], max error 2.07e-08
- *   sin(theta): odd/even polynomial degree 7 on [-1, 1], max error 2.09e-08
+ *   sin(theta+phi): odd/even polynomial degree 9 on [-1.35, 1.35], max error 1.34e-09
+ *   cos(theta+phi): odd/even polynomial degree 8 on [-1.35, 1.35], max error 2.08e-08
+ *   sin(theta): odd/even polynomial degree 7 on [-1, 1], max error 2.10e-08
  *   theta_d = asin(r (m_p+m_w)/(m_p l) sin(phi)): odd/even polynomial degree 7 on [-0.35, 0.35], max error 2.51e-08
  *   sin(phi): odd/even polynomial degree 5 on [-0.35, 0.35], max error 3.97e-09
- *   |u|^(4/9) (uprise_pow1d): 16 segments, degree 3, u in [3.72529e-09, 4], max abs error 1.45e-08 (relative 1.0e-06)
- *   |u|^(4/9) (uprise_pow2d): 16 segments, degree 3, u in [1.86265e-09, 1.42856], max abs error 1.06e-08 (relative 2.9e-06)
+ *   |u|^(4/9) (uprise_pow1d): 64 segments, degree 2, u in [3.72529e-09, 4], max abs error 2.79e-08 (relative 8.2e-06)
+ *   |u|^(4/9) (uprise_pow2d): 64 segments, degree 2, u in [1.86265e-09, 1.42856], max abs error 2.17e-08 (relative 1.1e-05)
  *   tanh: 128 segments of 2^-4, degree 3, max error 2.26e-07
- *   1/|D|: 32-bit udiv + one Newton step, relative error 1.21e-08
+ *   1/|D|: 32-bit udiv + one Newton step, relative error 1.18e-08
  *
  * Every signal: name, Q (fraction bits of the int32 container), interval of the exact value
  * over the envelope, bound on |computed - exact|.
@@ -26,166 +26,252 @@
  *   ph       Q31  [-0.35, +0.35]  +-0
  *   xdd      Q27  [-4, +4]  +-0
  *   e1n      Q28  [-4, +4]  +-0
- *   psi      Q30  [-1.35, +1.35]  +-4.7e-10
- *   x2_psi   Q28  [+0, +1.8225]  +-5e-09
- *   sps_p3   Q42  [-0.000198235, -0.000193417]  +-3e-13
- *   sps_p2   Q37  [+0.00797193, +0.00833322]  +-8.6e-12
- *   sps_p1   Q33  [-0.166667, -0.151479]  +-1.9e-10
- *   sps_p0   Q29  [+0.69625, +1]  +-3.9e-09
+ *   psi      Q30  [-1.35, +1.35]  +-9.3e-10
+ *   x2_psi   Q28  [+0, +1.8225]  +-6.2e-09
+ *   sps_p3   Q42  [-0.000198235, -0.000193417]  +-3.3e-13
+ *   sps_p2   Q37  [+0.00797193, +0.00833322]  +-1.2e-11
+ *   sps_p1   Q33  [-0.166667, -0.151479]  +-2e-10
+ *   sps_p0   Q29  [+0.69625, +1]  +-4.2e-09
  *   cps_p3   Q40  [-0.00138739, -0.0013442]  +-1.4e-12
- *   cps_p2   Q35  [+0.0391374, +0.0416659]  +-3.4e-11
- *   cps_p1   Q31  [-0.5, -0.424064]  +-9.7e-10
- *   cps      Q29  [+0.219007, +1]  +-2.6e-08
- *   x2_th    Q30  [+0, +1]  +-4.7e-10
- *   sth_p2   Q34  [+0.00813697, +0.00832994]  +-6.2e-11
- *   sth_p1   Q32  [-0.166666, -0.158336]  +-3.5e-10
- *   sth_p0   Q30  [+0.833334, +1]  +-1.6e-09
- *   x2_ph    Q34  [+0, +0.1225]  +-2.9e-11
- *   sphi_p1  Q28  [-0.166665, -0.165649]  +-4.4e-09
- *   sphi_p0  Q30  [+0.979584, +1]  +-1.7e-09
- *   thd_p2   Q26  [+0.0571696, +0.0630972]  +-1.6e-08
- *   thd_p1   Q28  [+0.0946999, +0.102429]  +-5.8e-09
+ *   cps_p2   Q35  [+0.0391374, +0.0416659]  +-5e-11
+ *   cps_p1   Q31  [-0.5, -0.424064]  +-1e-09
+ *   cps      Q29  [+0.219007, +1]  +-2.8e-08
+ *   x2_th    Q30  [+0, +1]  +-9.3e-10
+ *   sth_p2   Q34  [+0.00813697, +0.00832994]  +-6.9e-11
+ *   sth_p1   Q32  [-0.166666, -0.158336]  +-3.6e-10
+ *   sth_p0   Q30  [+0.833334, +1]  +-1.7e-09
+ *   x2_ph    Q34  [+0, +0.1225]  +-5.8e-11
+ *   sphi_p1  Q28  [-0.166665, -0.165649]  +-5.3e-09
+ *   sphi_p0  Q30  [+0.979584, +1]  +-1.8e-09
+ *   thd_p2   Q26  [+0.0571696, +0.0630972]  +-1.7e-08
+ *   thd_p1   Q28  [+0.0946999, +0.102429]  +-5.9e-09
  *   thd_p0   Q30  [+1.21192, +1.22447]  +-1.9e-09
  *   e3       Q29  [-1.42856, +1.42856]  +-2.8e-08
- *   sl1      Q26  [-18, +18]  +-1.5e-08
+ *   sl1      Q25  [-18, +18]  +-6e-08
  *   m1       Q28  [+0, +4]  +-0
- *   u1       Q30  [+0, +1.85175]  +-1.4e-08
- *   sig1     Q26  [-7.407, +7.407]  +-7.3e-08
- *   s1       Q26  [-18.1111, +18.1111]  +-3.1e-08
- *   gn1      Q29  [+2.5, +2.54012]  +-2.2e-09
- *   A1x      Q24  [-24.321, +24.321]  +-1.1e-07
- *   sl2      Q26  [-16.5714, +16.5714]  +-1.7e-07
+ *   u1       Q28  [+0, +1.85175]  +-2.8e-08
+ *   sig1     Q28  [-7.407, +7.407]  +-1.2e-07
+ *   s1       Q26  [-18.1111, +18.1111]  +-7.9e-08
+ *   gn1      Q29  [+2.5, +2.54012]  +-2.6e-09
+ *   A1x      Q24  [-24.321, +24.321]  +-1.4e-07
+ *   sl2      Q25  [-16.5714, +16.5714]  +-2.3e-07
  *   m2       Q29  [+0, +1.42856]  +-2.8e-08
- *   u2       Q30  [+0, +1.17178]  +-0.00044
- *   sig2     Q30  [-1.67396, +1.67396]  +-0.00062
- *   s2       Q26  [-16.5965, +16.5965]  +-9.6e-06
+ *   u2       Q28  [+0, +1.17178]  +-0.00044
+ *   sig2     Q30  [-1.67396, +1.67396]  +-7.9e-08
+ *   s2       Q26  [-16.5965, +16.5965]  +-2.4e-07
  *   gn2      Q28  [+6, +6.02539]  +-9.5e-06
- *   S        Q22  [-357.678, +357.678]  +-3e-05
- *   tS       Q30  [-1, +1]  +-3e-05
- *   W        Q22  [-360.678, +360.678]  +-0.00012
- *   sps      Q30  [-0.975723, +0.975723]  +-7.5e-09
- *   td2      Q24  [+0, +64]  +-3e-08
- *   spt      Q25  [-62.4463, +62.4463]  +-5.3e-07
- *   sphi     Q32  [-0.342898, +0.342898]  +-4.7e-09
- *   R1       Q26  [-23.5882, +23.5882]  +-2.9e-07
- *   sth      Q30  [-0.841471, +0.841471]  +-2.3e-08
- *   b        Q33  [+0.0455534, +0.208]  +-5.5e-09
- *   K1       Q31  [+0.29468, +0.78202]  +-1.7e-08
- *   K2       Q27  [+8.26075, +11.0223]  +-1e-07
- *   det      Q33  [+0.169235, +0.210424]  +-2.3e-09
+ *   S        Q20  [-357.678, +357.678]  +-4e-06
+ *   tS       Q30  [-1, +1]  +-4.2e-06
+ *   W        Q22  [-360.678, +360.678]  +-1.7e-05
+ *   sps      Q30  [-0.975723, +0.975723]  +-8.8e-09
+ *   td2      Q24  [+0, +64]  +-6e-08
+ *   spt      Q25  [-62.4463, +62.4463]  +-6.5e-07
+ *   sphi     Q32  [-0.342898, +0.342898]  +-4.8e-09
+ *   R1       Q26  [-23.5882, +23.5882]  +-3.2e-07
+ *   sth      Q30  [-0.841471, +0.841471]  +-2.4e-08
+ *   b        Q33  [+0.0455534, +0.208]  +-5.9e-09
+ *   K1       Q30  [+0.29468, +0.78202]  +-1.9e-08
+ *   K2       Q27  [+8.26075, +11.0223]  +-1.1e-07
+ *   det      Q33  [+0.169235, +0.210424]  +-2.6e-09
  *   A2       Q25  [-48.2031, +48.2031]  +-7.6e-05
  *   kA       Q21  [-558.066, +558.066]  +-0.00023
- *   kAW      Q21  [-918.744, +918.744]  +-0.00035
- *   R2       Q30  [-1.717, +1.717]  +-4.9e-08
- *   F        Q25  [-37.3719, +37.3719]  +-1.4e-06
- *   N        Q22  [-230.697, +230.697]  +-7.7e-05
- *   D        Q28  [-4.57725, -1.24709]  +-1.2e-07
- *   Dm       Q28  [+1.24709, +4.57725]  +-1.2e-07
- *   R        Q31  [+0.218472, +0.801864]  +-8.4e-08
+ *   kAW      Q21  [-918.744, +918.744]  +-0.00025
+ *   R2       Q30  [-1.717, +1.717]  +-5.1e-08
+ *   F        Q24  [-37.3719, +37.3719]  +-1.6e-06
+ *   N        Q22  [-230.697, +230.697]  +-5.7e-05
+ *   D        Q28  [-4.57725, -1.24709]  +-1.3e-07
+ *   Dm       Q28  [+1.24709, +4.57725]  +-1.3e-07
+ *   R        Q31  [+0.218472, +0.801864]  +-9.1e-08
  */
 #include "uprise_law.h"
 #include "uprise_fix.h"
 
-/* |u|^(4/9), u in Q28, result Q30: mantissa (1+z)^g on 16 segments, degree 3, Q30 */
-static const int32_t UPRISE_POW1D_C[16][4] = {
-    { INT32_C(1073741824), INT32_C(477216128), INT32_C(-132362441), INT32_C(63563530) },
-    { INT32_C(1103066314), INT32_C(461411365), INT32_C(-120470389), INT32_C(54686855) },
-    { INT32_C(1131447287), INT32_C(446989886), INT32_C(-110236722), INT32_C(47445065) },
-    { INT32_C(1158965126), INT32_C(433763371), INT32_C(-101356494), INT32_C(41471454) },
-    { INT32_C(1185689537), INT32_C(421577370), INT32_C(-93593038), INT32_C(36494899) },
-    { INT32_C(1211681435), INT32_C(410303869), INT32_C(-86760205), INT32_C(32311778) },
-    { INT32_C(1236994408), INT32_C(399835764), INT32_C(-80709804), INT32_C(28766998) },
-    { INT32_C(1261675894), INT32_C(390082673), INT32_C(-75322571), INT32_C(25740909) },
-    { INT32_C(1285768116), INT32_C(380967732), INT32_C(-70501569), INT32_C(23140126) },
-    { INT32_C(1309308852), INT32_C(372425110), INT32_C(-66167294), INT32_C(20890986) },
-    { INT32_C(1332332056), INT32_C(364398058), INT32_C(-62253996), INT32_C(18934811) },
-    { INT32_C(1354868377), INT32_C(356837365), INT32_C(-58706886), INT32_C(17224444) },
-    { INT32_C(1376945594), INT32_C(349700119), INT32_C(-55479987), INT32_C(15721664) },
-    { INT32_C(1398588971), INT32_C(342948711), INT32_C(-52534462), INT32_C(14395260) },
-    { INT32_C(1419821567), INT32_C(336550023), INT32_C(-49837310), INT32_C(13219559) },
-    { INT32_C(1440664494), INT32_C(330474765), INT32_C(-47360330), INT32_C(12173305) },
+/* |u|^(4/9), u in Q28, result Q28: mantissa (1+z)^g on 64 segments, degree 2, Q30 */
+static const int32_t UPRISE_POW1D_C[64][3] = {
+    { INT32_C(1073741824), INT32_C(477209284), INT32_C(-130967628) },
+    { INT32_C(1081166268), INT32_C(473116803), INT32_C(-127870448) },
+    { INT32_C(1088527515), INT32_C(469121095), INT32_C(-124891795) },
+    { INT32_C(1095827056), INT32_C(465218458), INT32_C(-122025450) },
+    { INT32_C(1103066317), INT32_C(461405382), INT32_C(-119265608) },
+    { INT32_C(1110246672), INT32_C(457678540), INT32_C(-116606842) },
+    { INT32_C(1117369444), INT32_C(454034775), INT32_C(-114044074) },
+    { INT32_C(1124435907), INT32_C(450471085), INT32_C(-111572549) },
+    { INT32_C(1131447290), INT32_C(446984622), INT32_C(-109187810) },
+    { INT32_C(1138404779), INT32_C(443572674), INT32_C(-106885674) },
+    { INT32_C(1145309519), INT32_C(440232659), INT32_C(-104662213) },
+    { INT32_C(1152162613), INT32_C(436962120), INT32_C(-102513736) },
+    { INT32_C(1158965128), INT32_C(433758713), INT32_C(-100436771) },
+    { INT32_C(1165718098), INT32_C(430620205), INT32_C(-98428049) },
+    { INT32_C(1172422518), INT32_C(427544463), INT32_C(-96484489) },
+    { INT32_C(1179079354), INT32_C(424529452), INT32_C(-94603187) },
+    { INT32_C(1185689540), INT32_C(421573226), INT32_C(-92781403) },
+    { INT32_C(1192253979), INT32_C(418673924), INT32_C(-91016550) },
+    { INT32_C(1198773547), INT32_C(415829770), INT32_C(-89306182) },
+    { INT32_C(1205249092), INT32_C(413039060), INT32_C(-87647986) },
+    { INT32_C(1211681437), INT32_C(410300164), INT32_C(-86039775) },
+    { INT32_C(1218071379), INT32_C(407611520), INT32_C(-84479476) },
+    { INT32_C(1224419692), INT32_C(404971632), INT32_C(-82965127) },
+    { INT32_C(1230727126), INT32_C(402379063), INT32_C(-81494866) },
+    { INT32_C(1236994410), INT32_C(399832436), INT32_C(-80066928) },
+    { INT32_C(1243222251), INT32_C(397330429), INT32_C(-78679637) },
+    { INT32_C(1249411337), INT32_C(394871771), INT32_C(-77331400) },
+    { INT32_C(1255562336), INT32_C(392455243), INT32_C(-76020704) },
+    { INT32_C(1261675895), INT32_C(390079671), INT32_C(-74746111) },
+    { INT32_C(1267752648), INT32_C(387743927), INT32_C(-73506252) },
+    { INT32_C(1273793207), INT32_C(385446926), INT32_C(-72299824) },
+    { INT32_C(1279798170), INT32_C(383187623), INT32_C(-71125586) },
+    { INT32_C(1285768118), INT32_C(380965013), INT32_C(-69982355) },
+    { INT32_C(1291703616), INT32_C(378778127), INT32_C(-68869004) },
+    { INT32_C(1297605216), INT32_C(376626030), INT32_C(-67784457) },
+    { INT32_C(1303473454), INT32_C(374507824), INT32_C(-66727688) },
+    { INT32_C(1309308853), INT32_C(372422639), INT32_C(-65697716) },
+    { INT32_C(1315111923), INT32_C(370369639), INT32_C(-64693607) },
+    { INT32_C(1320883159), INT32_C(368348016), INT32_C(-63714464) },
+    { INT32_C(1326623046), INT32_C(366356989), INT32_C(-62759432) },
+    { INT32_C(1332332057), INT32_C(364395805), INT32_C(-61827694) },
+    { INT32_C(1338010651), INT32_C(362463737), INT32_C(-60918467) },
+    { INT32_C(1343659279), INT32_C(360560080), INT32_C(-60031000) },
+    { INT32_C(1349278379), INT32_C(358684155), INT32_C(-59164576) },
+    { INT32_C(1354868379), INT32_C(356835304), INT32_C(-58318507) },
+    { INT32_C(1360429696), INT32_C(355012892), INT32_C(-57492134) },
+    { INT32_C(1365962741), INT32_C(353216302), INT32_C(-56684825) },
+    { INT32_C(1371467910), INT32_C(351444940), INT32_C(-55895973) },
+    { INT32_C(1376945595), INT32_C(349698228), INT32_C(-55124996) },
+    { INT32_C(1382396175), INT32_C(347975608), INT32_C(-54371337) },
+    { INT32_C(1387820024), INT32_C(346276539), INT32_C(-53634457) },
+    { INT32_C(1393217504), INT32_C(344600496), INT32_C(-52913843) },
+    { INT32_C(1398588972), INT32_C(342946971), INT32_C(-52208998) },
+    { INT32_C(1403934776), INT32_C(341315472), INT32_C(-51519447) },
+    { INT32_C(1409255255), INT32_C(339705520), INT32_C(-50844732) },
+    { INT32_C(1414550744), INT32_C(338116652), INT32_C(-50184413) },
+    { INT32_C(1419821568), INT32_C(336548418), INT32_C(-49538065) },
+    { INT32_C(1425068046), INT32_C(335000382), INT32_C(-48905281) },
+    { INT32_C(1430290490), INT32_C(333472119), INT32_C(-48285668) },
+    { INT32_C(1435489207), INT32_C(331963219), INT32_C(-47678848) },
+    { INT32_C(1440664495), INT32_C(330473281), INT32_C(-47084456) },
+    { INT32_C(1445816648), INT32_C(329001917), INT32_C(-46502141) },
+    { INT32_C(1450945952), INT32_C(327548749), INT32_C(-45931564) },
+    { INT32_C(1456052691), INT32_C(326113412), INT32_C(-45372399) },
 };
-/* 2^(E g) per binary exponent: Q30 mantissa and shift */
-static const int32_t UPRISE_POW1D_T[31] = { INT32_C(1578115395), INT32_C(1073741824), INT32_C(1461137137), INT32_C(1988300805), INT32_C(1352829926), INT32_C(1840917436), INT32_C(1252551019), INT32_C(1704458901), INT32_C(1159705314), INT32_C(1578115395), INT32_C(1073741824), INT32_C(1461137137), INT32_C(1988300805), INT32_C(1352829926), INT32_C(1840917436), INT32_C(1252551019), INT32_C(1704458901), INT32_C(1159705314), INT32_C(1578115395), INT32_C(1073741824), INT32_C(1461137137), INT32_C(1988300805), INT32_C(1352829926), INT32_C(1840917436), INT32_C(1252551019), INT32_C(1704458901), INT32_C(1159705314), INT32_C(1578115395), INT32_C(1073741824), INT32_C(1461137137), INT32_C(1988300805) };
-static const uint8_t UPRISE_POW1D_S[31] = { 43u, 42u, 42u, 42u, 41u, 41u, 40u, 40u, 39u, 39u, 38u, 38u, 38u, 37u, 37u, 36u, 36u, 35u, 35u, 34u, 34u, 34u, 33u, 33u, 32u, 32u, 31u, 31u, 30u, 30u, 30u };
+/* 2^(E g) per binary exponent, Q30: the result is the high word of mantissa * T */
+static const int32_t UPRISE_POW1D_T[31] = { INT32_C(192641), INT32_C(262144), INT32_C(356723), INT32_C(485425), INT32_C(660561), INT32_C(898885), INT32_C(1223194), INT32_C(1664511), INT32_C(2265049), INT32_C(3082257), INT32_C(4194304), INT32_C(5707567), INT32_C(7766800), INT32_C(10568984), INT32_C(14382167), INT32_C(19571110), INT32_C(26632170), INT32_C(36240791), INT32_C(49316106), INT32_C(67108864), INT32_C(91321071), INT32_C(124268800), INT32_C(169103741), INT32_C(230114679), INT32_C(313137755), INT32_C(426114725), INT32_C(579852657), INT32_C(789057697), INT32_C(1073741824), INT32_C(1461137137), INT32_C(1988300805) };
 
 static int32_t uprise_pow1d(int32_t u_in)
 {
     uint32_t u = (uint32_t)u_in;           /* u_in >= 0: proven */
-    unsigned p, seg, sh;
+    unsigned p, seg;
     uint32_t m;
     int32_t z, y;
-    int64_t prod;
     const int32_t *c;
     if (u == 0u) {
         return 0;
     }
     p = 31u - uq_clz(u);                   /* u = 2^p (1 + f) */
     m = u << (30u - p);                    /* Q30 mantissa in [1, 2) */
-    seg = (unsigned)(m >> 26u) & 15u;
-    z = (int32_t)((m - 0x40000000u - ((uint32_t)seg << 26u)) << 2u);   /* Q32 */
+    seg = (unsigned)(m >> 24u) & 63u;
+    z = (int32_t)((m - 0x40000000u - ((uint32_t)seg << 24u)) << 2u);   /* Q32 */
     c = UPRISE_POW1D_C[seg];
-    y = c[3];
-    y = c[2] + uq_mul_hi(z, y);
+    y = c[2];
     y = c[1] + uq_mul_hi(z, y);
     y = c[0] + uq_mul_hi(z, y);
     if (p > 30u) {
         p = 30u;
     }
-    prod = (int64_t)y * (int64_t)UPRISE_POW1D_T[p - 0u];
-    sh = UPRISE_POW1D_S[p - 0u];
-    return (int32_t)((prod + ((int64_t)1 << (sh - 1u))) >> sh);
+    return uq_mul_hi(y, UPRISE_POW1D_T[p - 0u]);
 }
 
-/* |u|^(4/9), u in Q29, result Q30: mantissa (1+z)^g on 16 segments, degree 3, Q30 */
-static const int32_t UPRISE_POW2D_C[16][4] = {
-    { INT32_C(1073741824), INT32_C(477216128), INT32_C(-132362441), INT32_C(63563530) },
-    { INT32_C(1103066314), INT32_C(461411365), INT32_C(-120470389), INT32_C(54686855) },
-    { INT32_C(1131447287), INT32_C(446989886), INT32_C(-110236722), INT32_C(47445065) },
-    { INT32_C(1158965126), INT32_C(433763371), INT32_C(-101356494), INT32_C(41471454) },
-    { INT32_C(1185689537), INT32_C(421577370), INT32_C(-93593038), INT32_C(36494899) },
-    { INT32_C(1211681435), INT32_C(410303869), INT32_C(-86760205), INT32_C(32311778) },
-    { INT32_C(1236994408), INT32_C(399835764), INT32_C(-80709804), INT32_C(28766998) },
-    { INT32_C(1261675894), INT32_C(390082673), INT32_C(-75322571), INT32_C(25740909) },
-    { INT32_C(1285768116), INT32_C(380967732), INT32_C(-70501569), INT32_C(23140126) },
-    { INT32_C(1309308852), INT32_C(372425110), INT32_C(-66167294), INT32_C(20890986) },
-    { INT32_C(1332332056), INT32_C(364398058), INT32_C(-62253996), INT32_C(18934811) },
-    { INT32_C(1354868377), INT32_C(356837365), INT32_C(-58706886), INT32_C(17224444) },
-    { INT32_C(1376945594), INT32_C(349700119), INT32_C(-55479987), INT32_C(15721664) },
-    { INT32_C(1398588971), INT32_C(342948711), INT32_C(-52534462), INT32_C(14395260) },
-    { INT32_C(1419821567), INT32_C(336550023), INT32_C(-49837310), INT32_C(13219559) },
-    { INT32_C(1440664494), INT32_C(330474765), INT32_C(-47360330), INT32_C(12173305) },
+/* |u|^(4/9), u in Q29, result Q28: mantissa (1+z)^g on 64 segments, degree 2, Q30 */
+static const int32_t UPRISE_POW2D_C[64][3] = {
+    { INT32_C(1073741824), INT32_C(477209284), INT32_C(-130967628) },
+    { INT32_C(1081166268), INT32_C(473116803), INT32_C(-127870448) },
+    { INT32_C(1088527515), INT32_C(469121095), INT32_C(-124891795) },
+    { INT32_C(1095827056), INT32_C(465218458), INT32_C(-122025450) },
+    { INT32_C(1103066317), INT32_C(461405382), INT32_C(-119265608) },
+    { INT32_C(1110246672), INT32_C(457678540), INT32_C(-116606842) },
+    { INT32_C(1117369444), INT32_C(454034775), INT32_C(-114044074) },
+    { INT32_C(1124435907), INT32_C(450471085), INT32_C(-111572549) },
+    { INT32_C(1131447290), INT32_C(446984622), INT32_C(-109187810) },
+    { INT32_C(1138404779), INT32_C(443572674), INT32_C(-106885674) },
+    { INT32_C(1145309519), INT32_C(440232659), INT32_C(-104662213) },
+    { INT32_C(1152162613), INT32_C(436962120), INT32_C(-102513736) },
+    { INT32_C(1158965128), INT32_C(433758713), INT32_C(-100436771) },
+    { INT32_C(1165718098), INT32_C(430620205), INT32_C(-98428049) },
+    { INT32_C(1172422518), INT32_C(427544463), INT32_C(-96484489) },
+    { INT32_C(1179079354), INT32_C(424529452), INT32_C(-94603187) },
+    { INT32_C(1185689540), INT32_C(421573226), INT32_C(-92781403) },
+    { INT32_C(1192253979), INT32_C(418673924), INT32_C(-91016550) },
+    { INT32_C(1198773547), INT32_C(415829770), INT32_C(-89306182) },
+    { INT32_C(1205249092), INT32_C(413039060), INT32_C(-87647986) },
+    { INT32_C(1211681437), INT32_C(410300164), INT32_C(-86039775) },
+    { INT32_C(1218071379), INT32_C(407611520), INT32_C(-84479476) },
+    { INT32_C(1224419692), INT32_C(404971632), INT32_C(-82965127) },
+    { INT32_C(1230727126), INT32_C(402379063), INT32_C(-81494866) },
+    { INT32_C(1236994410), INT32_C(399832436), INT32_C(-80066928) },
+    { INT32_C(1243222251), INT32_C(397330429), INT32_C(-78679637) },
+    { INT32_C(1249411337), INT32_C(394871771), INT32_C(-77331400) },
+    { INT32_C(1255562336), INT32_C(392455243), INT32_C(-76020704) },
+    { INT32_C(1261675895), INT32_C(390079671), INT32_C(-74746111) },
+    { INT32_C(1267752648), INT32_C(387743927), INT32_C(-73506252) },
+    { INT32_C(1273793207), INT32_C(385446926), INT32_C(-72299824) },
+    { INT32_C(1279798170), INT32_C(383187623), INT32_C(-71125586) },
+    { INT32_C(1285768118), INT32_C(380965013), INT32_C(-69982355) },
+    { INT32_C(1291703616), INT32_C(378778127), INT32_C(-68869004) },
+    { INT32_C(1297605216), INT32_C(376626030), INT32_C(-67784457) },
+    { INT32_C(1303473454), INT32_C(374507824), INT32_C(-66727688) },
+    { INT32_C(1309308853), INT32_C(372422639), INT32_C(-65697716) },
+    { INT32_C(1315111923), INT32_C(370369639), INT32_C(-64693607) },
+    { INT32_C(1320883159), INT32_C(368348016), INT32_C(-63714464) },
+    { INT32_C(1326623046), INT32_C(366356989), INT32_C(-62759432) },
+    { INT32_C(1332332057), INT32_C(364395805), INT32_C(-61827694) },
+    { INT32_C(1338010651), INT32_C(362463737), INT32_C(-60918467) },
+    { INT32_C(1343659279), INT32_C(360560080), INT32_C(-60031000) },
+    { INT32_C(1349278379), INT32_C(358684155), INT32_C(-59164576) },
+    { INT32_C(1354868379), INT32_C(356835304), INT32_C(-58318507) },
+    { INT32_C(1360429696), INT32_C(355012892), INT32_C(-57492134) },
+    { INT32_C(1365962741), INT32_C(353216302), INT32_C(-56684825) },
+    { INT32_C(1371467910), INT32_C(351444940), INT32_C(-55895973) },
+    { INT32_C(1376945595), INT32_C(349698228), INT32_C(-55124996) },
+    { INT32_C(1382396175), INT32_C(347975608), INT32_C(-54371337) },
+    { INT32_C(1387820024), INT32_C(346276539), INT32_C(-53634457) },
+    { INT32_C(1393217504), INT32_C(344600496), INT32_C(-52913843) },
+    { INT32_C(1398588972), INT32_C(342946971), INT32_C(-52208998) },
+    { INT32_C(1403934776), INT32_C(341315472), INT32_C(-51519447) },
+    { INT32_C(1409255255), INT32_C(339705520), INT32_C(-50844732) },
+    { INT32_C(1414550744), INT32_C(338116652), INT32_C(-50184413) },
+    { INT32_C(1419821568), INT32_C(336548418), INT32_C(-49538065) },
+    { INT32_C(1425068046), INT32_C(335000382), INT32_C(-48905281) },
+    { INT32_C(1430290490), INT32_C(333472119), INT32_C(-48285668) },
+    { INT32_C(1435489207), INT32_C(331963219), INT32_C(-47678848) },
+    { INT32_C(1440664495), INT32_C(330473281), INT32_C(-47084456) },
+    { INT32_C(1445816648), INT32_C(329001917), INT32_C(-46502141) },
+    { INT32_C(1450945952), INT32_C(327548749), INT32_C(-45931564) },
+    { INT32_C(1456052691), INT32_C(326113412), INT32_C(-45372399) },
 };
-/* 2^(E g) per binary exponent: Q30 mantissa and shift */
-static const int32_t UPRISE_POW2D_T[30] = { INT32_C(1159705314), INT32_C(1578115395), INT32_C(1073741824), INT32_C(1461137137), INT32_C(1988300805), INT32_C(1352829926), INT32_C(1840917436), INT32_C(1252551019), INT32_C(1704458901), INT32_C(1159705314), INT32_C(1578115395), INT32_C(1073741824), INT32_C(1461137137), INT32_C(1988300805), INT32_C(1352829926), INT32_C(1840917436), INT32_C(1252551019), INT32_C(1704458901), INT32_C(1159705314), INT32_C(1578115395), INT32_C(1073741824), INT32_C(1461137137), INT32_C(1988300805), INT32_C(1352829926), INT32_C(1840917436), INT32_C(1252551019), INT32_C(1704458901), INT32_C(1159705314), INT32_C(1578115395), INT32_C(1073741824) };
-static const uint8_t UPRISE_POW2D_S[30] = { 43u, 43u, 42u, 42u, 42u, 41u, 41u, 40u, 40u, 39u, 39u, 38u, 38u, 38u, 37u, 37u, 36u, 36u, 35u, 35u, 34u, 34u, 34u, 33u, 33u, 32u, 32u, 31u, 31u, 30u };
+/* 2^(E g) per binary exponent, Q30: the result is the high word of mantissa * T */
+static const int32_t UPRISE_POW2D_T[30] = { INT32_C(141566), INT32_C(192641), INT32_C(262144), INT32_C(356723), INT32_C(485425), INT32_C(660561), INT32_C(898885), INT32_C(1223194), INT32_C(1664511), INT32_C(2265049), INT32_C(3082257), INT32_C(4194304), INT32_C(5707567), INT32_C(7766800), INT32_C(10568984), INT32_C(14382167), INT32_C(19571110), INT32_C(26632170), INT32_C(36240791), INT32_C(49316106), INT32_C(67108864), INT32_C(91321071), INT32_C(124268800), INT32_C(169103741), INT32_C(230114679), INT32_C(313137755), INT32_C(426114725), INT32_C(579852657), INT32_C(789057697), INT32_C(1073741824) };
 
 static int32_t uprise_pow2d(int32_t u_in)
 {
     uint32_t u = (uint32_t)u_in;           /* u_in >= 0: proven */
-    unsigned p, seg, sh;
+    unsigned p, seg;
     uint32_t m;
     int32_t z, y;
-    int64_t prod;
     const int32_t *c;
     if (u == 0u) {
         return 0;
     }
     p = 31u - uq_clz(u);                   /* u = 2^p (1 + f) */
     m = u << (30u - p);                    /* Q30 mantissa in [1, 2) */
-    seg = (unsigned)(m >> 26u) & 15u;
-    z = (int32_t)((m - 0x40000000u - ((uint32_t)seg << 26u)) << 2u);   /* Q32 */
+    seg = (unsigned)(m >> 24u) & 63u;
+    z = (int32_t)((m - 0x40000000u - ((uint32_t)seg << 24u)) << 2u);   /* Q32 */
     c = UPRISE_POW2D_C[seg];
-    y = c[3];
-    y = c[2] + uq_mul_hi(z, y);
+    y = c[2];
     y = c[1] + uq_mul_hi(z, y);
     y = c[0] + uq_mul_hi(z, y);
     if (p > 29u) {
         p = 29u;
     }
-    prod = (int64_t)y * (int64_t)UPRISE_POW2D_T[p - 0u];
-    sh = UPRISE_POW2D_S[p - 0u];
-    return (int32_t)((prod + ((int64_t)1 << (sh - 1u))) >> sh);
+    return uq_mul_hi(y, UPRISE_POW2D_T[p - 0u]);
 }
 
 /* tanh(S): 128 segments of width 2^-4, degree 3; +-1 beyond 8 */
@@ -326,11 +412,11 @@ static int32_t uprise_tanh(int32_t s)
     int32_t y, z;
     unsigned i;
     const int32_t *c;
-    if (a >= INT32_C(33554432)) {
+    if (a >= INT32_C(8388608)) {
         y = INT32_C(1073741824);
     } else {
-        i = (unsigned)a >> 18u;
-        z = (int32_t)((uint32_t)(a - (int32_t)(i << 18u)) << 10u);   /* Q32 */
+        i = (unsigned)a >> 16u;
+        z = (int32_t)((uint32_t)(a - (int32_t)(i << 16u)) << 12u);   /* Q32 */
         c = UPRISE_TANH_C[i];
         y = c[3];
         y = c[2] + uq_mul_hi(z, y);
@@ -340,15 +426,16 @@ static int32_t uprise_tanh(int32_t s)
     return s < 0 ? -y : y;
 }
 
-/* 1/d, d in Q28 within [334764353, 1228696222] (proven), result Q31:
+/* 1/d, d in Q28 within [334764350, 1228696225] (proven), result Q31:
  * y0 = 2^31 / (d >> 15) (one 32-bit division), one Newton-Raphson step y0 (2 - d y0). */
 static int32_t uprise_recip(int32_t d)
 {
     uint32_t d16 = (uint32_t)d >> 15u;
-    int32_t y0, two_m;
+    int32_t y0;
+    int32_t two_m;
     int64_t e;
     if (d16 == 0u) {
-        d16 = 1u;                          /* unreachable (d >= 334764353): guards the division */
+        d16 = 1u;                          /* unreachable (d >= 334764350): guards the division */
     }
     y0 = (int32_t)((0x80000000u / d16) << 13u);
     e = ((int64_t)d * (int64_t)y0 + ((int64_t)1 << 29)) >> 30;
@@ -367,7 +454,7 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out)
         || (uint32_t)in->x_d + 536870912u > 1073741824u
         || (uint32_t)in->xdot_d + 536870912u > 1073741824u
         || (uint32_t)in->xddot_d + 536870912u > 1073741824u
-        || (uint32_t)in->phi + 751619276u > 1503238552u) {
+        || (uint32_t)in->phi + 751619277u > 1503238554u) {
         if (in->x == INT32_MIN) {
             flags |= UPRISE_FLAG_REJECTED | UPRISE_FLAG_ENVELOPE;
         } else if (in->x > 536870912 || in->x < -536870912) {
@@ -405,7 +492,7 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out)
         }
         if (in->phi == INT32_MIN) {
             flags |= UPRISE_FLAG_REJECTED | UPRISE_FLAG_ENVELOPE;
-        } else if (in->phi > 751619276 || in->phi < -751619276) {
+        } else if (in->phi > 751619277 || in->phi < -751619277) {
             flags |= UPRISE_FLAG_ENVELOPE;
         }
     }
@@ -428,62 +515,62 @@ void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out)
         const int32_t ph = in->phi;  /* [-0.35, 0.35] Q31 (exact) */
         const int32_t xdd = in->xddot_d;  /* [-4, 4] Q27 (exact) */
         const int32_t e1n = uq_shl(e1, 8u);  /* e1 in its best format  [-4, 4] +-0 Q28 */
-        const int32_t psi = uq_shl(th, 1u) + uq_shr(ph, 1u);  /* theta + phi  [-1.35, 1.35] +-4.7e-10 Q30 */
-        const int32_t x2_psi = uq_mul_hi(psi, psi);  /* [0, 1.8225] +-5e-09 Q28 */
-        const int32_t sps_p3 = INT32_C(-871847511) + uq_mul_hi(x2_psi, INT32_C(186035966));  /* [-0.000198235, -0.000193417] +-3e-13 Q42 */
-        const int32_t sps_p2 = INT32_C(1145308774) + uq_mul(x2_psi, sps_p3, 33u);  /* [0.00797193, 0.00833322] +-8.6e-12 Q37 */
-        const int32_t sps_p1 = INT32_C(-1431655540) + uq_mul_hi(x2_psi, sps_p2);  /* [-0.166667, -0.151479] +-1.9e-10 Q33 */
-        const int32_t sps_p0 = INT32_C(536870911) + uq_mul_hi(x2_psi, sps_p1);  /* [0.69625, 1] +-3.9e-09 Q29 */
+        const int32_t psi = uq_shl(th, 1u) + (ph >> 1);  /* theta + phi  [-1.35, 1.35] +-9.3e-10 Q30 */
+        const int32_t x2_psi = uq_mul_hi(psi, psi);  /* [0, 1.8225] +-6.2e-09 Q28 */
+        const int32_t sps_p3 = INT32_C(-871847511) + uq_mul_hi(x2_psi, INT32_C(186035966));  /* [-0.000198235, -0.000193417] +-3.3e-13 Q42 */
+        const int32_t sps_p2 = INT32_C(1145308774) + uq_mul_t(x2_psi, sps_p3, 33u);  /* [0.00797193, 0.00833322] +-1.2e-11 Q37 */
+        const int32_t sps_p1 = INT32_C(-1431655540) + uq_mul_hi(x2_psi, sps_p2);  /* [-0.166667, -0.151479] +-2e-10 Q33 */
+        const int32_t sps_p0 = INT32_C(536870911) + uq_mul_hi(x2_psi, sps_p1);  /* [0.69625, 1] +-4.2e-09 Q29 */
         const int32_t cps_p3 = INT32_C(-1525446779) + uq_mul_hi(x2_psi, INT32_C(416841120));  /* [-0.00138739, -0.0013442] +-1.4e-12 Q40 */
-        const int32_t cps_p2 = INT32_C(1431629693) + uq_mul(x2_psi, cps_p3, 33u);  /* [0.0391374, 0.0416659] +-3.4e-11 Q35 */
-        const int32_t cps_p1 = INT32_C(-1073741601) + uq_mul_hi(x2_psi, cps_p2);  /* [-0.5, -0.424064] +-9.7e-10 Q31 */
-        const int32_t cps = INT32_C(536870912) + uq_mul(x2_psi, cps_p1, 30u);  /* cos(psi)  [0.0887502, 1] +-5.2e-09 Q29 */
-        const int32_t x2_th = uq_mul(th, th, 28u);  /* [0, 1] +-4.7e-10 Q30 */
-        const int32_t sth_p2 = INT32_C(143107358) + uq_mul_hi(x2_th, INT32_C(-13260771));  /* [0.00813697, 0.00832994] +-6.2e-11 Q34 */
-        const int32_t sth_p1 = INT32_C(-715824976) + uq_mul_hi(x2_th, sth_p2);  /* [-0.166666, -0.158336] +-3.5e-10 Q32 */
-        const int32_t sth_p0 = INT32_C(1073741801) + uq_mul_hi(x2_th, sth_p1);  /* [0.833334, 1] +-1.6e-09 Q30 */
-        const int32_t x2_ph = uq_mul(ph, ph, 28u);  /* [0, 0.1225] +-2.9e-11 Q34 */
-        const int32_t sphi_p1 = INT32_C(-44738794) + uq_mul_hi(x2_ph, INT32_C(556799));  /* [-0.166665, -0.165649] +-4.4e-09 Q28 */
-        const int32_t sphi_p0 = INT32_C(1073741812) + uq_mul_hi(x2_ph, sphi_p1);  /* [0.979584, 1] +-1.7e-09 Q30 */
-        const int32_t thd_p2 = INT32_C(3836586) + uq_mul_hi(x2_ph, INT32_C(811822));  /* [0.0571696, 0.0630972] +-1.6e-08 Q26 */
-        const int32_t thd_p1 = INT32_C(25420800) + uq_mul_hi(x2_ph, thd_p2);  /* [0.0946999, 0.102429] +-5.8e-09 Q28 */
+        const int32_t cps_p2 = INT32_C(1431629693) + uq_mul_t(x2_psi, cps_p3, 33u);  /* [0.0391374, 0.0416659] +-5e-11 Q35 */
+        const int32_t cps_p1 = INT32_C(-1073741601) + uq_mul_hi(x2_psi, cps_p2);  /* [-0.5, -0.424064] +-1e-09 Q31 */
+        const int32_t cps = INT32_C(536870912) + uq_mul_t(x2_psi, cps_p1, 30u);  /* cos(psi)  [0.219007, 1] +-2.8e-08 Q29 */
+        const int32_t x2_th = uq_mul_t(th, th, 28u);  /* [0, 1] +-9.3e-10 Q30 */
+        const int32_t sth_p2 = INT32_C(143107358) + uq_mul_hi(x2_th, INT32_C(-13260771));  /* [0.00813697, 0.00832994] +-6.9e-11 Q34 */
+        const int32_t sth_p1 = INT32_C(-715824976) + uq_mul_hi(x2_th, sth_p2);  /* [-0.166666, -0.158336] +-3.6e-10 Q32 */
+        const int32_t sth_p0 = INT32_C(1073741801) + uq_mul_hi(x2_th, sth_p1);  /* [0.833334, 1] +-1.7e-09 Q30 */
+        const int32_t x2_ph = uq_mul_t(ph, ph, 28u);  /* [0, 0.1225] +-5.8e-11 Q34 */
+        const int32_t sphi_p1 = INT32_C(-44738794) + uq_mul_hi(x2_ph, INT32_C(556799));  /* [-0.166665, -0.165649] +-5.3e-09 Q28 */
+        const int32_t sphi_p0 = INT32_C(1073741812) + uq_mul_hi(x2_ph, sphi_p1);  /* [0.979584, 1] +-1.8e-09 Q30 */
+        const int32_t thd_p2 = INT32_C(3836586) + uq_mul_hi(x2_ph, INT32_C(811822));  /* [0.0571696, 0.0630972] +-1.7e-08 Q26 */
+        const int32_t thd_p1 = INT32_C(25420800) + uq_mul_hi(x2_ph, thd_p2);  /* [0.0946999, 0.102429] +-5.9e-09 Q28 */
         const int32_t thd_p0 = INT32_C(1301292426) + uq_mul_hi(x2_ph, thd_p1);  /* [1.21192, 1.22447] +-1.9e-09 Q30 */
         const int32_t e3 = th - uq_mul_hi(ph, thd_p0);  /* theta - theta_d  [-1.42856, 1.42856] +-2.8e-08 Q29 */
-        const int32_t sl1 = uq_shr(e2, 1u) + uq_mul(e1n, INT32_C(1342177280), 31u);  /* [-18, 18] +-1.5e-08 Q26 */
+        const int32_t sl1 = (e2 >> 2) + uq_mul_hi(e1n, INT32_C(1342177280));  /* [-18, 18] +-6e-08 Q25 */
         const int32_t m1 = (e1n < 0 ? -e1n : e1n);  /* |e1|  [0, 4] +-0 Q28 */
-        const int32_t u1 = uprise_pow1d(m1);  /* |.|^(4/9)  [0, 1.85175] +-1.4e-08 Q30 */
-        const int32_t sig1 = uq_mul_hi(e1n, u1);  /* sig(e1)^rho1 = e |e|^(rho-1)  [-7.407, 7.407] +-7.3e-08 Q26 */
-        const int32_t s1 = sl1 + uq_mul_hi(sig1, INT32_C(64424509));  /* s1  [-18.1111, 18.1111] +-3.1e-08 Q26 */
-        const int32_t gn1 = INT32_C(1342177280) + uq_mul_hi(u1, INT32_C(46528812));  /* [2.5, 2.54012] +-2.2e-09 Q29 */
-        const int32_t A1x = uq_mul_hi(e2, gn1) - uq_shr(xdd, 3u);  /* A1 - xddot_d  [-24.321, 24.321] +-1.1e-07 Q24 */
-        const int32_t sl2 = e4 + uq_mul(e3, INT32_C(1610612736), 31u);  /* [-16.5714, 16.5714] +-1.7e-07 Q26 */
-        const int32_t m2 = (e3 < 0 ? -e3 : e3);  /* |e2|  [0, 1.42856] +-2.8e-08 Q29 */
-        const int32_t u2 = uprise_pow2d(m2);  /* |.|^(4/9)  [0, 1.17178] +-0.00044 Q30 */
-        const int32_t sig2 = uq_mul(e3, u2, 29u);  /* sig(e2)^rho2 = e |e|^(rho-1)  [-1.67396, 1.67396] +-0.00062 Q30 */
-        const int32_t s2 = sl2 + uq_mul_hi(sig2, INT32_C(4026532));  /* s2  [-16.5965, 16.5965] +-9.6e-06 Q26 */
-        const int32_t gn2 = INT32_C(1610612736) + uq_mul_hi(u2, INT32_C(23264406));  /* [6, 6.02539] +-9.5e-06 Q28 */
-        const int32_t S = uq_mul(s1, INT32_C(1140850688), 30u) + uq_mul_hi(s2, INT32_C(805306368));  /* S = k1 s1 + k2 s2  [-357.678, 357.678] +-3e-05 Q22 */
-        const int32_t tS = uprise_tanh(S);  /* tanh(S)  [-1, 1] +-3e-05 Q30 */
-        const int32_t W = uq_mul_hi(tS, INT32_C(50331648)) + uq_mul(S, INT32_C(1073741824), 30u);  /* eta tanh(S) + eps S  [-360.678, 360.678] +-0.00012 Q22 */
-        const int32_t sps = uq_mul(psi, sps_p0, 29u);  /* sin(psi)  [-0.975723, 0.975723] +-7.5e-09 Q30 */
-        const int32_t td2 = uq_mul(e4, e4, 28u);  /* thetadot^2  [0, 64] +-3e-08 Q24 */
-        const int32_t spt = uq_mul(sps, td2, 29u);  /* [-62.4463, 62.4463] +-5.3e-07 Q25 */
-        const int32_t sphi = uq_mul(ph, sphi_p0, 29u);  /* sin(phi)  [-0.342898, 0.342898] +-4.7e-09 Q32 */
-        const int32_t R1 = uq_mul_hi(spt, INT32_C(1786706395)) - uq_mul_hi(sphi, INT32_C(2074422899));  /* m_p l sin(psi) thd^2 - g (m_p+m_w) sin(phi)  [-23.5882, 23.5882] +-2.9e-07 Q26 */
-        const int32_t sth = uq_mul(th, sth_p0, 29u);  /* sin(theta)  [-0.841471, 0.841471] +-2.3e-08 Q30 */
-        const int32_t b = uq_mul(cps, INT32_C(1786706395), 29u);  /* b = m_p l cos(psi)  [0.0455534, 0.208] +-5.5e-09 Q33 */
-        const int32_t K1 = INT32_C(1972850278) - uq_mul(b, INT32_C(1610612736), 31u);  /* k1 c - k2 b  [0.29468, 0.78202] +-1.7e-08 Q31 */
-        const int32_t K2 = INT32_C(1583332983) - uq_mul_hi(b, INT32_C(1140850688));  /* k2 a - k1 b  [8.26075, 11.0223] +-1e-07 Q27 */
-        const int32_t det = INT32_C(1825350707) - uq_mul(b, b, 33u);  /* det = a c - b^2  [0.169235, 0.210424] +-2.3e-09 Q33 */
-        const int32_t A2 = uq_mul(e4, gn2, 29u);  /* (alpha2 + rho beta |e|^(rho-1)) edot  [-48.2031, 48.2031] +-7.6e-05 Q25 */
-        const int32_t kA = uq_mul(A1x, INT32_C(1140850688), 29u) + uq_mul_hi(A2, INT32_C(805306368));  /* [-558.066, 558.066] +-0.00023 Q21 */
-        const int32_t kAW = kA + uq_shr(W, 1u);  /* k1 A1 + k2 A2 + W  [-918.744, 918.744] +-0.00035 Q21 */
-        const int32_t R2 = uq_mul(sth, INT32_C(1095474359), 29u);  /* m_p g l sin(theta)  [-1.717, 1.717] +-4.9e-08 Q30 */
-        const int32_t F = uq_mul_hi(R1, K1) + uq_mul_hi(R2, K2);  /* [-37.3719, 37.3719] +-1.4e-06 Q25 */
-        const int32_t N = uq_shr(F, 3u) + uq_mul_hi(det, kAW);  /* N = k1 F1 + k2 F2 + det (k1 A1 + k2 A2 + W);  tau = -N / D  [-230.697, 230.697] +-7.7e-05 Q22 */
-        const int32_t D = INT32_C(-84087407) + uq_mul(cps, INT32_C(-1144608784), 29u);  /* D = k1 G1 + k2 G2 = det (k1 g1 + k2 g2)  [-4.57725, -1.24709] +-1.2e-07 Q28 */
-        const int32_t Dm = -D;  /* |D|  [1.24709, 4.57725] +-1.2e-07 Q28 */
-        const int32_t R = uprise_recip(Dm);  /* 1/|D| (Newton-Raphson)  [0.218472, 0.801864] +-8.4e-08 Q31 */
+        const int32_t u1 = uprise_pow1d(m1);  /* |.|^(4/9)  [0, 1.85175] +-2.8e-08 Q28 */
+        const int32_t sig1 = uq_mul_t(e1n, u1, 28u);  /* sig(e1)^rho1 = e1 |e1|^(rho1-1)  [-7.407, 7.407] +-1.2e-07 Q28 */
+        const int32_t s1 = uq_shl(sl1, 1u) + uq_mul_hi(sig1, INT32_C(16106127));  /* s1  [-18.1111, 18.1111] +-7.9e-08 Q26 */
+        const int32_t gn1 = INT32_C(1342177280) + uq_mul_hi(u1, INT32_C(186115249));  /* [2.5, 2.54012] +-2.6e-09 Q29 */
+        const int32_t A1x = uq_mul_hi(e2, gn1) - (xdd >> 3);  /* A1 - xddot_d  [-24.321, 24.321] +-1.4e-07 Q24 */
+        const int32_t sl2 = (e4 >> 1) + uq_mul_hi(e3, INT32_C(1610612736));  /* [-16.5714, 16.5714] +-2.3e-07 Q25 */
+        const int32_t m2 = (e3 < 0 ? -e3 : e3);  /* |e3|  [0, 1.42856] +-2.8e-08 Q29 */
+        const int32_t u2 = uprise_pow2d(m2);  /* |.|^(4/9)  [0, 1.17178] +-0.00044 Q28 */
+        const int32_t sig2 = uq_mul_t(e3, u2, 27u);  /* sig(e3)^rho2 = e3 |e3|^(rho2-1)  [-1.67396, 1.67396] +-7.9e-08 Q30 */
+        const int32_t s2 = uq_shl(sl2, 1u) + uq_mul_hi(sig2, INT32_C(4026532));  /* s2  [-16.5965, 16.5965] +-2.4e-07 Q26 */
+        const int32_t gn2 = INT32_C(1610612736) + uq_mul_hi(u2, INT32_C(93057625));  /* [6, 6.02539] +-9.5e-06 Q28 */
+        const int32_t S = uq_mul_hi(s1, INT32_C(1140850688)) + uq_mul_hi(s2, INT32_C(201326592));  /* S = k1 s1 + k2 s2  [-357.678, 357.678] +-4e-06 Q20 */
+        const int32_t tS = uprise_tanh(S);  /* tanh(S)  [-1, 1] +-4.2e-06 Q30 */
+        const int32_t W = uq_mul_hi(tS, INT32_C(50331648)) + uq_mul_t(S, INT32_C(1073741824), 28u);  /* eta tanh(S) + eps S  [-360.678, 360.678] +-1.7e-05 Q22 */
+        const int32_t sps = uq_mul_t(psi, sps_p0, 29u);  /* sin(psi)  [-0.975723, 0.975723] +-8.8e-09 Q30 */
+        const int32_t td2 = uq_mul_t(e4, e4, 28u);  /* thetadot^2  [0, 64] +-6e-08 Q24 */
+        const int32_t spt = uq_mul_t(sps, td2, 29u);  /* [-62.4463, 62.4463] +-6.5e-07 Q25 */
+        const int32_t sphi = uq_mul_t(ph, sphi_p0, 29u);  /* sin(phi)  [-0.342898, 0.342898] +-4.8e-09 Q32 */
+        const int32_t R1 = uq_mul_hi(spt, INT32_C(1786706395)) - uq_mul_hi(sphi, INT32_C(2074422899));  /* m_p l sin(psi) thd^2 - g (m_p+m_w) sin(phi)  [-23.5882, 23.5882] +-3.2e-07 Q26 */
+        const int32_t sth = uq_mul_t(th, sth_p0, 29u);  /* sin(theta)  [-0.841471, 0.841471] +-2.4e-08 Q30 */
+        const int32_t b = uq_mul_t(cps, INT32_C(1786706395), 29u);  /* b = m_p l cos(psi)  [0.0455534, 0.208] +-5.9e-09 Q33 */
+        const int32_t K1 = INT32_C(986425139) - uq_mul_hi(b, INT32_C(1610612736));  /* k1 c - k2 b  [0.29468, 0.78202] +-1.9e-08 Q30 */
+        const int32_t K2 = INT32_C(1583332983) - uq_mul_hi(b, INT32_C(1140850688));  /* k2 a - k1 b  [8.26075, 11.0223] +-1.1e-07 Q27 */
+        const int32_t det = INT32_C(1825350707) - uq_mul_t(b, b, 33u);  /* det = a c - b^2  [0.169235, 0.210424] +-2.6e-09 Q33 */
+        const int32_t A2 = uq_mul_t(e4, gn2, 29u);  /* (alpha2 + rho beta |e|^(rho-1)) edot  [-48.2031, 48.2031] +-7.6e-05 Q25 */
+        const int32_t kA = uq_mul_t(A1x, INT32_C(1140850688), 29u) + uq_mul_hi(A2, INT32_C(805306368));  /* [-558.066, 558.066] +-0.00023 Q21 */
+        const int32_t kAW = kA + (W >> 1);  /* k1 A1 + k2 A2 + W  [-918.744, 918.744] +-0.00025 Q21 */
+        const int32_t R2 = uq_mul_t(sth, INT32_C(1095474359), 29u);  /* m_p g l sin(theta)  [-1.717, 1.717] +-5.1e-08 Q30 */
+        const int32_t F = uq_mul_hi(R1, K1) + uq_mul_t(R2, K2, 33u);  /* [-37.3719, 37.3719] +-1.6e-06 Q24 */
+        const int32_t N = (F >> 2) + uq_mul_hi(det, kAW);  /* N = k1 F1 + k2 F2 + det (k1 A1 + k2 A2 + W);  tau = -N / D  [-230.697, 230.697] +-5.7e-05 Q22 */
+        const int32_t D = INT32_C(-84087407) + uq_mul_t(cps, INT32_C(-1144608784), 29u);  /* D = k1 G1 + k2 G2 = det (k1 g1 + k2 g2)  [-4.57725, -1.24709] +-1.3e-07 Q28 */
+        const int32_t Dm = -D;  /* |D|  [1.24709, 4.57725] +-1.3e-07 Q28 */
+        const int32_t R = uprise_recip(Dm);  /* 1/|D| (Newton-Raphson)  [0.218472, 0.801864] +-9.1e-08 Q31 */
         const int64_t p = (int64_t)N * (int64_t)R;   /* Q53 */
         int64_t t = (p + ((int64_t)1 << 26) + (p >> 63)) >> 27;   /* Q26 */
         if (t > 805306368) {
