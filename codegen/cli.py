@@ -67,6 +67,9 @@ def _check_tools(a) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from host.errors import one_line_warnings
+
+    one_line_warnings("codegen")
     a = _parser().parse_args(argv)
     try:
         _check_tools(a)

@@ -185,30 +185,70 @@ def _write(path: Path, text: str) -> None:
 
 
 def generate(cfg, out_dir: str | Path, arith: str = "fixed", proto: bool = True, rounding: str = "nearest") -> Path:
-    """Write the law, manifest.json and (proto=True) uprise_proto.h / uprise.dbc."""
+    """Write the law, manifest.json and (proto=True) uprise_proto.h / uprise.dbc.
+
+    All or nothing: every file is rendered and written into a temporary folder next to
+    ``out_dir`` first; only when all of them succeeded do they replace the old ones (a new
+    folder is renamed into place whole; into an existing one each file is os.replace()d,
+    manifest.json last). A failed run leaves the previous output untouched and no partial
+    files, so a folder never mixes files of two configurations.
+    """
+    import os
+    import shutil
+    import tempfile
+
     out = Path(out_dir)
-    d, files = render(cfg, arith, rounding)
+    d, files = render(cfg, arith, rounding)          # design errors: nothing written yet
+    parent = out.parent if str(out.parent) else Path(".")
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        for stale in LAW_FILES:
-            if stale not in files and (out / stale).exists():
-                (out / stale).unlink()
+        if out.exists() and not out.is_dir():
+            raise UserError(f"output folder {out}: cannot write (exists and is not a folder)")
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)      # mkdtemp's 0700 would become the output's mode
+    except OSError as exc:
+        raise UserError(f"output folder {out}: cannot write ({exc.strerror or exc})") from None
+    try:
         for name, text in files.items():
-            _write(out / name, text)
+            _write(tmp / name, text)
         extra: dict[str, str] = {}
         if proto:
             from codegen import proto as proto_mod
 
             schema = proto_mod.load_schema()
             q = d.qformats
-            h = proto_mod.render_c_header(schema, q, out)
-            db = proto_mod.render_dbc(schema, q, out / "uprise.dbc")
+            h = proto_mod.render_c_header(schema, q, tmp)
+            db = proto_mod.render_dbc(schema, q, tmp / "uprise.dbc")
             extra = {h.name: h.read_text(encoding="utf-8"), db.name: db.read_text(encoding="utf-8")}
         m = manifest(cfg, d, files, extra)
-        _write(out / "manifest.json", json.dumps(m, indent=2, sort_keys=True) + "\n")
+        _write(tmp / "manifest.json", json.dumps(m, indent=2, sort_keys=True) + "\n")
+        _commit(tmp, out, [*files, *extra, "manifest.json"], stale=[f for f in LAW_FILES if f not in files])
     except OSError as exc:
         raise UserError(f"output folder {out}: cannot write ({exc.strerror or exc})") from None
+    except ValueError as exc:
+        if isinstance(exc, UserError):
+            raise
+        raise UserError(f"generation failed for {cfg.source}: {exc} (nothing written to {out})") from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def _commit(tmp: Path, out: Path, names: list[str], stale: list[str]) -> None:
+    """Move the finished files from ``tmp`` into ``out`` (see generate)."""
+    import os
+
+    if not out.exists():
+        os.rename(tmp, out)              # atomic: the folder appears complete or not at all
+        tmp.mkdir()                      # (so the caller's clean-up has something to remove)
+        return
+    names = sorted(n for n in names if n != "manifest.json") + ["manifest.json"]
+    for name in names:
+        os.replace(tmp / name, out / name)
+    for name in stale:
+        (out / name).unlink(missing_ok=True)
 
 
 def law_hash(law_dir: str | Path) -> str:

@@ -29,6 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from host.errors import one_line_warnings
+
+    one_line_warnings("hil")
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -159,6 +159,7 @@ def run_command(args) -> int:
 
 def _run(args, scenario) -> int:
     from hil.codec import Codec
+    from hil.links import LinkError
     from hil.runner import RunOptions, Runner, load_law, plot_run, summary_lines
     from host.controller import make_controller
 
@@ -187,7 +188,10 @@ def _run(args, scenario) -> int:
     controller = make_controller(scenario.config, "tss")
     with open_dut(args, codec, controller) as link:
         runner = Runner(scenario, link, law, opts, label=f"{args.dut} {scenario.name}")
-        rep = runner.run()
+        try:
+            rep = runner.run()
+        except LinkError as exc:       # the device or link died mid-run: a failed check (exit 1)
+            rep = runner.abort_report(f"link failed: {exc}")
     rep["dut"] = args.dut
     for line in summary_lines(rep):
         print(line)
@@ -201,7 +205,7 @@ def _run(args, scenario) -> int:
         from host.sim import simulate
 
         paths = plot_run(runner, args.plot)
-        if runner.loop.done:   # the paper's figures of this closed loop, next to the float run
+        if runner.loop.done and runner.loop.ended is None:   # the paper's figures of this closed loop, next to the float run
             traces = {f"HIL {args.dut}": runner.loop.trace(), "float reference": simulate(scenario)}
             paths += plot_scenario(scenario, traces, Path(args.plot) / f"{args.dut}-{scenario.name}")
         for p in paths:

@@ -71,7 +71,7 @@ def run(args) -> int:
     from host import metrics
     from host.config import load_config
     from host.scenario import load_scenario
-    from host.sim import simulate
+    from host.sim import PlantLeftDomain, simulate
 
     json_path = _writable(args.json, "--json") if args.json else None
     trace_path = _writable(args.trace, "--trace") if args.trace else None
@@ -80,7 +80,18 @@ def run(args) -> int:
     cfg = load_config(args.config) if args.config else None
     sc = load_scenario(args.scenario, config=cfg)
     t0 = time.perf_counter()
-    tr = simulate(sc, args.controller, progress=None if not args.quiet else False)
+    try:
+        tr = simulate(sc, args.controller, progress=None if not args.quiet else False)
+    except PlantLeftDomain as exc:
+        # a result, not bad input: the robot fell or the state diverged (exit 1, like a failed check)
+        print(f"{sc.name} [{args.controller}]: {exc} after {exc.step} steps: FAIL")
+        if json_path:
+            json_path.write_text(json.dumps(_clean({"scenario": sc.name, "controller": args.controller, "pass": False,
+                                                    "ended": str(exc), "t_end": exc.t, "steps": exc.step}),
+                                            indent=2) + "\n")
+        if trace_path and exc.trace is not None:
+            write_trace(trace_path, exc.trace)
+        return 1
     wall = time.perf_counter() - t0
     m = metrics.compute(tr, sc)
     report = {"scenario": sc.name, "controller": args.controller, "friction": sc.friction,

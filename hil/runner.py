@@ -257,6 +257,8 @@ class Runner:
         silent = 0
         t_start = time.perf_counter()
         for k in range(n):
+            if self._plant_ended(k):
+                break
             obs = loop.observe()
             raw = codec.quantise_inputs(obs)
             seq = (k + 1) & 0xFFFF
@@ -307,6 +309,20 @@ class Runner:
             bar.update(k + 1, st)
         wall = time.perf_counter() - t_start
         bar.done()
+        return self.report(wall)
+
+    def _plant_ended(self, step: int) -> bool:
+        """issue 11: the simulated robot fell or diverged (host.sim.domain_check): stop, a failed run."""
+        if self.loop.ended is None:
+            return False
+        self.stats.aborted = f"plant {self.loop.ended}"
+        self._event(step, "plant", self.stats.aborted)
+        return True
+
+    def abort_report(self, why: str, wall: float = 0.0) -> dict:
+        """issue 11: the report of a run the link ended (the device died): a failed check, not bad input."""
+        self.stats.aborted = why
+        self._event(self.stats.steps, "abort", why)
         return self.report(wall)
 
     # -- report -------------------------------------------------------------------

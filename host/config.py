@@ -14,7 +14,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
-from host.errors import ConfigError
+from host.errors import ConfigError, warn
 
 CONFIG_DIR = Path(__file__).parent / "config"
 DEFAULT_CONFIG = CONFIG_DIR / "paper.toml"
@@ -220,6 +220,7 @@ def validate(cfg: Config) -> None:
         # the firmware counts ticks in a uint32_t: a larger UPRISE_TIMEOUT_TICKS never fires
         raise ConfigError(f"limits.timeout_ms: at most 2^32 - 1 control periods, got {cfg.limits.timeout_ms!r} ms ({ticks} ticks)")
     _positive("envelope", e, "x", "x_err", "xdot", "xddot_d", "theta", "thetadot", "phi")
+    _ranges(cfg)
     if e.theta >= math.pi / 2:
         raise ConfigError(f"envelope.theta: must be below pi/2 (the robot lies on the ground), got {e.theta!r}")
     if e.phi >= math.pi / 2:
@@ -228,3 +229,64 @@ def validate(cfg: Config) -> None:
     from host.model import check_envelope
 
     check_envelope(cfg)
+
+
+# -- semantic ranges ------------------------------------------------------------------------
+# Hard limits (ConfigError) are where a value stops meaning anything for this robot or for the
+# 32-bit wire formats; soft ranges (one-line warning) are where it is legal but almost surely
+# a typo. Both are stated in docs/faults.md.
+MAX_TIMEOUT_MS = 10_000.0      # a fail-safe that waits 10 s or more protects nothing
+WARN_TIMEOUT_MS = 1_000.0
+MAX_TORQUE = 1.0e4             # N m: no motor of a two-wheeled robot; a typo for 10.0?
+MAX_ENVELOPE = {"x": 1.0e5, "x_err": 1.0e5, "xdot": 100.0, "xddot_d": 1000.0, "thetadot": 1000.0}
+# Smallest envelope bound: 2^16 LSB at the finest wire format (Q31), else the bound itself is
+# a handful of LSB (envelope.xdot = 1e-12 gave UPRISE_ENV_XDOT 0: any motion tripped ENVELOPE).
+MIN_ENVELOPE = 2.0 ** 16 / 2.0 ** 31
+WARN_ENVELOPE_BELOW = {"x": 0.1, "x_err": 0.01, "xdot": 0.05, "xddot_d": 0.01, "theta": 0.05,
+                       "thetadot": 0.1, "phi": 0.0}
+WARN_RANGES = {("plant", "m_w"): (0.01, 1000.0), ("plant", "m_p"): (0.01, 1000.0),
+               ("plant", "r"): (0.005, 5.0), ("plant", "l"): (0.005, 5.0), ("plant", "g"): (1.0, 30.0),
+               ("plant", "i_w"): (1e-7, 100.0), ("plant", "i_p"): (1e-6, 1000.0),
+               ("rate", "control_hz"): (50.0, 20_000.0)}
+
+
+def _ranges(cfg: Config) -> None:
+    r, lim, e = cfg.rate, cfg.limits, cfg.envelope
+    if r.control_hz > 100_000:
+        raise ConfigError(f"rate.control_hz: at most 100000 Hz (the firmware's tick), got {r.control_hz!r}")
+    if r.substeps > 1000:
+        raise ConfigError(f"rate.plant_dt: at most 1000 plant steps per control period, got {r.substeps} "
+                          f"({r.plant_dt!r} s)")
+    period_ms = 1e3 / r.control_hz
+    if lim.timeout_ms < period_ms * (1 - 1e-9):
+        raise ConfigError(f"limits.timeout_ms: at least one control period ({period_ms:g} ms): the firmware counts "
+                          f"whole ticks, got {lim.timeout_ms!r} ms")
+    if lim.timeout_ms > MAX_TIMEOUT_MS:
+        raise ConfigError(f"limits.timeout_ms: at most {MAX_TIMEOUT_MS:g} ms (the drive would keep its last torque "
+                          f"that long after the link died), got {lim.timeout_ms!r} ms")
+    ticks = lim.timeout_ms / period_ms
+    if abs(ticks - round(ticks)) > 1e-6:
+        warn(f"limits.timeout_ms: {lim.timeout_ms!r} ms is not a whole number of control periods; the firmware "
+             f"times out after {math.ceil(ticks - 1e-9)} ticks ({math.ceil(ticks - 1e-9) * period_ms:g} ms)")
+    if lim.timeout_ms > WARN_TIMEOUT_MS:
+        warn(f"limits.timeout_ms: {lim.timeout_ms!r} ms: the drive keeps its last torque that long after the link dies")
+    if lim.torque > MAX_TORQUE:
+        raise ConfigError(f"limits.torque: at most {MAX_TORQUE:g} N m, got {lim.torque!r}")
+    for name, top in MAX_ENVELOPE.items():
+        v = getattr(e, name)
+        if v > top:
+            raise ConfigError(f"envelope.{name}: at most {top:g}, got {v!r}")
+    for name in ("x", "x_err", "xdot", "xddot_d", "theta", "thetadot", "phi"):
+        v = getattr(e, name)
+        if v < MIN_ENVELOPE:
+            raise ConfigError(f"envelope.{name}: at least {MIN_ENVELOPE:.3g} (2^16 LSB of the finest wire format), "
+                              f"got {v!r}")
+        if v < WARN_ENVELOPE_BELOW[name]:
+            warn(f"envelope.{name}: {v!r} is very small: any state beyond it gives zero torque and ENVELOPE")
+    if e.x_err > e.x:
+        raise ConfigError(f"envelope.x_err: must not exceed envelope.x = {e.x!r} (a tracking-error bound "
+                          f"wider than the track is surely a mistake), got {e.x_err!r}")
+    for (sec, name), (lo, hi) in WARN_RANGES.items():
+        v = getattr(getattr(cfg, sec), name)
+        if not lo <= v <= hi:
+            warn(f"{sec}.{name}: {v!r} is outside the plausible range [{lo:g}, {hi:g}]")

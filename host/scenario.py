@@ -8,12 +8,15 @@ from pathlib import Path
 from typing import Any
 
 from host.config import CONFIG_DIR, Config, load_config
-from host.errors import UserError
+from host.errors import UserError, warn
 from host.model import FRICTION_MODES, equilibrium
 from host.reference import Step, VelocityProfile
 from host.terrain import Terrain, from_segments
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
+#: Memory/duration guard: the trace keeps ~0.5 kB per control step (one row of 13 floats plus the
+#: noise sample), so 2,000,000 steps (2,000 s at 1 kHz; paper-terrain is 131,000) is ~1 GB.
+MAX_STEPS = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -154,6 +157,52 @@ def from_mapping(raw: dict, name: str, source: str = "", config: Config | None =
     met = raw.get("metrics", {}).get("kind", "stabilize")
     if met not in ("stabilize", "terrain"):
         raise UserError(f"{w}metrics.kind: must be 'stabilize' or 'terrain', got {met!r}")
-    return Scenario(name=name, description=str(raw.get("description", "")), config=config, duration=duration,
-                    friction=friction, initial=initial, terrain=terrain, reference=reference,
-                    disturbances=tuple(pulses), noise_std=std, noise_seed=seed, metrics=met, source=source)
+    sc = Scenario(name=name, description=str(raw.get("description", "")), config=config, duration=duration,
+                  friction=friction, initial=initial, terrain=terrain, reference=reference,
+                  disturbances=tuple(pulses), noise_std=std, noise_seed=seed, metrics=met, source=source)
+    _semantic(sc, w)
+    return sc
+
+
+def _semantic(sc: Scenario, w: str) -> None:
+    """Values that are well-formed but outside what the configuration's envelope allows."""
+    cfg = sc.config
+    e, hz = cfg.envelope, cfg.rate.control_hz
+    duration_steps = sc.duration * hz
+    if duration_steps > MAX_STEPS:
+        raise UserError(f"{w}duration: {sc.duration:g} s is {duration_steps:,.0f} control steps at {hz:g} Hz; the "
+                        f"limit is {MAX_STEPS:,} (about 0.5 kB of trace per step)")
+    if round(duration_steps) < 1:
+        raise UserError(f"{w}duration: {sc.duration:g} s is shorter than one control period ({1 / hz:g} s)")
+    bounds = {"x": e.x, "xdot": e.xdot, "theta": e.theta, "thetadot": e.thetadot}
+    for key, v in zip(("x", "xdot", "theta", "thetadot"), sc.initial):
+        if abs(v) >= bounds[key]:
+            what = " (the fall angle: the robot starts fallen)" if key == "theta" else ""
+            raise UserError(f"{w}initial.{key}: |{v:g}| is beyond envelope.{key} = {bounds[key]:g}{what}")
+    ref = sc.reference
+    if isinstance(ref, Step):
+        if abs(ref.x) > e.x:
+            raise UserError(f"{w}reference.x: |{ref.x:g}| m is beyond envelope.x = {e.x:g} m")
+        if abs(ref.x - sc.initial[0]) > e.x_err:
+            warn(f"{w}reference.x: the first |x - x_d| = {abs(ref.x - sc.initial[0]):g} m exceeds envelope.x_err = "
+                 f"{e.x_err:g} m: the firmware answers ENVELOPE (zero torque) from the first step")
+    else:
+        if ref.v_max > e.xdot:
+            raise UserError(f"{w}reference.v_max: {ref.v_max:g} m/s is beyond envelope.xdot = {e.xdot:g} m/s")
+        if ref.v_max / ref.ramp > e.xddot_d:
+            raise UserError(f"{w}reference.ramp: v_max / ramp = {ref.v_max / ref.ramp:g} m/s^2 is beyond "
+                            f"envelope.xddot_d = {e.xddot_d:g} m/s^2")
+        if abs(sc.initial[0]) + ref.distance > e.x:
+            raise UserError(f"{w}reference.distance: {ref.distance:g} m from x = {sc.initial[0]:g} m leaves "
+                            f"envelope.x = {e.x:g} m")
+    lim = cfg.limits.torque
+    for i, p in enumerate(sc.disturbances):
+        if p.t_start < 0:
+            raise UserError(f"{w}disturbance[{i}].t_start: must be >= 0, got {p.t_start:g}")
+        if p.t_start >= sc.duration:
+            warn(f"{w}disturbance[{i}].t_start: {p.t_start:g} s is after the end ({sc.duration:g} s): never applied")
+        if abs(p.torque) > 10 * lim:
+            warn(f"{w}disturbance[{i}].torque: {p.torque:g} N m is more than 10x limits.torque ({lim:g} N m): "
+                 f"the robot will most likely fall")
+    if sc.noise_std > 0.1 * e.theta:
+        warn(f"{w}noise.theta_std: {sc.noise_std:g} rad is more than a tenth of envelope.theta ({e.theta:g} rad)")

@@ -9,6 +9,7 @@ the slope under the robot), ``advance(tau)`` holds tau + disturbance over the pe
 """
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -35,6 +36,26 @@ def rk4(accel, phi_of, x, xd, th, thd, u, h):
     h6 = h / 6.0
     return (x + h6 * (xd + 2 * xd2 + 2 * xd3 + xd4), xd + h6 * (a1 + 2 * a2 + 2 * a3 + a4),
             th + h6 * (thd + 2 * thd2 + 2 * thd3 + thd4), thd + h6 * (b1 + 2 * b2 + 2 * b3 + b4))
+
+
+class PlantLeftDomain(Exception):
+    """The simulated robot fell (|theta + phi| reached pi/2: it lies on the slope, where the
+    model ends) or its state stopped being finite. Not bad input: a result. ``trace`` holds
+    the steps up to it."""
+
+    def __init__(self, message: str, t: float, step: int, trace: dict | None = None):
+        super().__init__(message)
+        self.t, self.step, self.trace = t, step, trace
+
+
+def domain_check(state, phi: float, t: float) -> str | None:
+    """Why the plant left the model's domain at t, or None while it is inside."""
+    if not all(math.isfinite(v) for v in state):
+        return f"diverged at t = {t:.4f} s (non-finite state x, xdot, theta, thetadot = {', '.join(f'{v:g}' for v in state)})"
+    psi = state[2] + phi
+    if abs(psi) >= math.pi / 2:
+        return f"fell at t = {t:.4f} s (|theta + phi| = {abs(psi):.3f} rad reached pi/2: the robot lies on the slope)"
+    return None
 
 
 class Observation(NamedTuple):
@@ -74,10 +95,11 @@ class ClosedLoop:
         self.step = 0
         self._rows: list[tuple] = []
         self._obs: Observation | None = None
+        self.ended: str | None = None         # "fell at t = ..." / "diverged at t = ...": the run stops
 
     @property
     def done(self) -> bool:
-        return self.step >= self.n_steps
+        return self.step >= self.n_steps or self.ended is not None
 
     def observe(self) -> Observation:
         sc = self.scenario
@@ -101,13 +123,17 @@ class ClosedLoop:
         x, xd, th, thd = self.state
         t0 = obs.t
         d0 = dist(t0)
-        for j in range(self.sub):
-            u = tau + (d0 if j == 0 else dist(t0 + j * h))
-            x, xd, th, thd = rk4(accel, phi_of, x, xd, th, thd, u, h)
+        try:
+            for j in range(self.sub):
+                u = tau + (d0 if j == 0 else dist(t0 + j * h))
+                x, xd, th, thd = rk4(accel, phi_of, x, xd, th, thd, u, h)
+        except (ValueError, OverflowError, ZeroDivisionError):   # math.cos(inf) and friends
+            x = xd = th = thd = math.nan
         self._rows.append((t0, obs.x, obs.xdot, obs.theta_true, obs.thetadot, obs.theta, obs.x_d, obs.xdot_d,
                            obs.xddot_d, obs.theta_d, obs.phi, tau, d0))
         self.state = [x, xd, th, thd]
         self.step += 1
+        self.ended = domain_check(self.state, phi_of(x) if math.isfinite(x) else 0.0, self.step * self.dt_c)
 
     def trace(self) -> dict[str, np.ndarray]:
         """One row per control step: the inputs the controller saw and the torque it commanded."""
@@ -143,6 +169,8 @@ def run_loop(loop: ClosedLoop, torque: Callable[[Observation], float], progress:
         loop.advance(torque(loop.observe()))
         if loop.step % every == 0:
             bar.update(loop.step)
+    if loop.ended:
+        raise PlantLeftDomain(loop.ended, loop.step * loop.dt_c, loop.step, loop.trace())
     return loop.trace()
 
 

@@ -56,6 +56,12 @@ def uniform(phi: float) -> Terrain:
     return Terrain(ends=(), slopes=(phi,))
 
 
+def _finite(v: Any, name: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise UserError(f"{name}: must be a finite number, got {v!r}")
+    return float(v)
+
+
 def from_segments(segments: Sequence[dict[str, Any]], where: str = "terrain.segments") -> Terrain:
     """[{until = 20, slope_deg = 0}, {until = 50, slope_deg = 10}, {until = 100, height = 0}, {slope_deg = 0}]."""
     if not segments:
@@ -73,7 +79,7 @@ def from_segments(segments: Sequence[dict[str, Any]], where: str = "terrain.segm
         if "until" in seg:
             if last:
                 raise UserError(f"{name}.until: the last segment runs to the end of the path; remove 'until'")
-            end = float(seg["until"])
+            end = _finite(seg["until"], f"{name}.until")
             if end <= start:
                 raise UserError(f"{name}.until: must be beyond the previous end {start:g} m, got {end:g}")
         elif not last:
@@ -83,11 +89,11 @@ def from_segments(segments: Sequence[dict[str, Any]], where: str = "terrain.segm
         if ("slope_deg" in seg) == ("height" in seg):
             raise UserError(f"{name}: give exactly one of slope_deg or height")
         if "slope_deg" in seg:
-            phi = math.radians(float(seg["slope_deg"]))
+            phi = math.radians(_finite(seg["slope_deg"], f"{name}.slope_deg"))
         else:
             if last:
                 raise UserError(f"{name}.height: the last segment has no end; give slope_deg")
-            rise = float(seg["height"]) - h
+            rise = _finite(seg["height"], f"{name}.height") - h
             if abs(rise) > end - start:
                 raise UserError(f"{name}.height: rise {rise:g} m over {end - start:g} m is steeper than vertical")
             phi = math.asin(rise / (end - start))
