@@ -190,8 +190,10 @@ def _run(args, scenario) -> int:
         runner = Runner(scenario, link, law, opts, label=f"{args.dut} {scenario.name}")
         try:
             rep = runner.run()
-        except LinkError as exc:       # the device or link died mid-run: a failed check (exit 1)
-            rep = runner.abort_report(f"link failed: {exc}")
+        except LinkError as exc:
+            if runner.stats.replies == 0:  # never reached a device: a wrong link or no device (exit 2)
+                raise LinkError(f"no device answered on {link.spec}: {exc}") from None
+            rep = runner.abort_report(f"link failed: {exc}")   # the device died mid-run: a failed check
     rep["dut"] = args.dut
     for line in summary_lines(rep):
         print(line)

@@ -42,7 +42,12 @@ class HostDut:
             link, fd = link[:-3], True
         if link in ("pty", "serial:pty"):
             args, want = ["--pty"], "PTY"
+        elif link.startswith("serial:pty@"):
+            raise UserError(f"bad host DUT link {link!r}: a pty has no baud rate; use serial:pty")
         elif link.startswith("serial:"):
+            if "@" in link:
+                raise UserError(f"bad host DUT link {link!r}: the host port takes no baud rate (it opens "
+                                f"the tty raw at 115200); use serial:PATH")
             if not link.partition(":")[2]:
                 raise UserError(f"bad host DUT link {link!r}: use pty, serial:PATH or socketcan:IFACE")
             args, want = ["--serial", link.partition(":")[2]], "SERIAL"

@@ -103,6 +103,10 @@ class SerialLink(Link):
 
 def _why(exc: BaseException) -> str:
     text = str(exc)
+    if text.startswith("read failed: "):          # pyserial's own prefix: ours says it already
+        text = text[len("read failed: "):]
+    if text == "socket disconnected":
+        return "the other end closed the connection (is a device listening there?)"
     if "No such file" in text or "could not open port" in text and "Errno 2" in text:
         return "no such device"
     if "Connection refused" in text:
