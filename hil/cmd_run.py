@@ -50,6 +50,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="FILE", help="write the report as JSON")
     p.add_argument("--log", metavar="FILE", help="log all traffic (.log = candump -L, .asc, .blf, .csv)")
     p.add_argument("--plot", metavar="DIR", help="write plots of the run")
+    p.add_argument("--inject", metavar="SPEC",
+                   help="fault injection, e.g. drop=0.01,corrupt=0.001,silence=5.0s+0.1 (classes: drop duplicate "
+                        "reorder corrupt delay silence envelope nonfinite kill; docs/faults.md); each fault's "
+                        "expected firmware reaction is checked instead of failing the run")
+    p.add_argument("--inject-seed", type=int, default=0, metavar="N", help="seed of every injected choice (default 0)")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                    help="progress line on stderr (default: when stderr is a terminal)")
 
@@ -87,6 +92,15 @@ def open_dut(args, codec, controller):
         if args.dut != "host":
             raise UserError(f"--fd: --dut {args.dut} talks serial; CAN FD needs --dut host or board with a CAN link")
         kw["fd"] = True
+    plan = getattr(args, "inject_plan", None)
+    if plan is not None and "kill" in plan.classes:
+        if args.dut != "host":
+            raise UserError("--inject kill: needs --dut host (the harness must be able to restart the device)")
+        with mod.launch_controlled(link=args.link, law_dir=args.law, config=controller.cfg, **kw) as (spec, control):
+            args.device_control = control
+            with parse_link(spec, log=args.log, fd=args.fd) as link:
+                yield link
+        return
     with launch(link=args.link, law_dir=args.law, config=controller.cfg, **kw) as spec:
         with parse_link(spec, log=args.log, fd=args.fd) as link:
             yield link
@@ -140,6 +154,15 @@ def run_command(args) -> int:
         raise UserError(f"--timeout-ms must be positive, got {args.timeout_ms}")
     if args.max_missed is not None and args.max_missed < 0:
         raise UserError(f"--max-missed must be >= 0, got {args.max_missed}")
+    args.inject_plan = None
+    if args.inject is not None:
+        from hil.inject import parse_inject
+
+        args.inject_plan = parse_inject(args.inject, args.inject_seed)
+        if args.realtime:
+            raise UserError("--inject: runs in lockstep (its pauses would break real-time pacing); drop --realtime")
+        if args.dut == "reference":
+            raise UserError("--inject: the reference DUT has no firmware to react; use --dut host|qemu|board")
     # output paths are checked before the run, not after it
     if args.json:
         _writable(args.json, "--json")
@@ -187,7 +210,13 @@ def _run(args, scenario) -> int:
     codec = Codec(law.qformats)
     controller = make_controller(scenario.config, "tss")
     with open_dut(args, codec, controller) as link:
-        runner = Runner(scenario, link, law, opts, label=f"{args.dut} {scenario.name}")
+        if args.inject_plan is not None:
+            link = _injecting(args, link, codec, law, scenario)
+            from hil.inject import make_runner
+
+            runner = make_runner(scenario, link, law, opts, label=f"{args.dut} {scenario.name}")
+        else:
+            runner = Runner(scenario, link, law, opts, label=f"{args.dut} {scenario.name}")
         try:
             rep = runner.run()
         except LinkError as exc:
@@ -197,6 +226,11 @@ def _run(args, scenario) -> int:
     rep["dut"] = args.dut
     for line in summary_lines(rep):
         print(line)
+    if "injection" in rep:
+        from hil.inject import summary_lines as inject_lines
+
+        for line in inject_lines(rep["injection"]):
+            print(line)
     if args.json:
         try:
             Path(args.json).write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
@@ -213,6 +247,24 @@ def _run(args, scenario) -> int:
         for p in paths:
             print(f"  plot: {p}")
     return 0 if rep["pass"] else 1
+
+
+def _injecting(args, link, codec, law, scenario):
+    """issue 11: wrap the open link in hil.inject.InjectingLink (faults out, reactions recorded)."""
+    from hil.inject import InjectingLink
+    from hil.links import parse_link
+
+    env = None
+    if args.law:
+        try:
+            env = json.loads((Path(args.law) / "manifest.json").read_text()).get("envelope_raw")
+        except (OSError, ValueError):
+            env = None
+    timeout_ms = law.timeout_ms if law.timeout_ms is not None else scenario.config.limits.timeout_ms
+    return InjectingLink(link, args.inject_plan, codec, dt=scenario.config.rate.control_dt,
+                         device_timeout=timeout_ms / 1e3, envelope_raw=env,
+                         control=getattr(args, "device_control", None),
+                         reopen=lambda spec: parse_link(spec, fd=args.fd))
 
 
 def main(argv: list[str] | None = None) -> int:

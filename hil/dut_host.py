@@ -133,15 +133,36 @@ def launch(link: str | None = None, law_dir=None, config=None, fd: bool = False)
     """Build the host port for ``law_dir`` and run it; yields a hil link spec.
 
     CAN FD: ``link="socketcan:vcan0,fd"`` or ``fd=True``; the yielded spec ends in ``,fd``."""
+    with launch_controlled(link, law_dir, config, fd) as (spec, _control):
+        yield spec
+
+
+@contextlib.contextmanager
+def launch_controlled(link: str | None = None, law_dir=None, config=None, fd: bool = False):
+    """Like launch(), yielding (spec, control): ``control.kill()`` SIGKILLs the device,
+    ``control.start()`` starts a fresh one and returns its link spec (hil/inject.py: kill)."""
     from codegen.firmware import build_hostport
+    from hil.inject import DeviceControl
 
     tmp = Path(tempfile.mkdtemp(prefix="uprise-dut-host-"))
     try:
         law = _law_dir_or_generate(law_dir, config, tmp)
         exe = build_hostport(law, tmp / "build")
         with HostDut(exe) as dut:
-            info = dut.start(link or "pty", fd=fd)
-            time.sleep(0.05)  # the boot STATUS is written before the harness opens the pty
-            yield info["spec"]
+            def start() -> str:
+                info = dut.start(link or "pty", fd=fd)
+                time.sleep(0.05)  # the boot STATUS is written before the harness opens the pty
+                return info["spec"]
+
+            def kill() -> None:
+                p, dut.proc = dut.proc, None
+                if p is not None:
+                    p.kill()
+                    p.wait()
+                    for f in (p.stdout, p.stderr):
+                        if f:
+                            f.close()
+
+            yield start(), DeviceControl(kill, start)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
