@@ -55,12 +55,13 @@ EXPECTED = {
     "nonfinite": "an input INT32_MIN (the wire's no-value): TORQUE fault ENVELOPE, flags ENVELOPE|REJECTED, "
                  "tau 0; latched until COMMIT cmd=1 (5 steps later), then normal",
     "kill": "the device is killed and restarted: no TORQUE for that step; the new device boots (STATUS "
-            "fault NONE, last_seq 0) and the next step is normal",
+            "fault NONE, mode IDLE, last_seq 0) and the next step is normal",
 }
 CLASSES = tuple(EXPECTED)
 RATE_ORDER = ("kill", "silence", "delay", "envelope", "nonfinite", "corrupt", "reorder", "duplicate", "drop")
 LATCH_STEPS = 5           # latched steps checked before the injector sends the reset
 NO_REPLY_GRACE = 0.005    # s: how long to wait for a TORQUE that must not come (a late one is still seen)
+KILL_BOOT_WAIT = 2.0      # s: the restarted device's first periodic STATUS comes within 100 ticks
 MAX_LISTED = 200          # faults listed one by one in the report (all are counted)
 
 
@@ -370,6 +371,16 @@ class InjectingLink(Link):
         self.inner = self.reopen(spec)
         self.inner._logger = logger
         self.spec = self.inner.spec
+        # Opening a tty flushes what the new device said at boot; its periodic STATUS (every 100
+        # ticks) then shows a fresh device: mode IDLE, last_seq 0. Wait for it (kept for recv).
+        until = time.perf_counter() + KILL_BOOT_WAIT
+        while time.perf_counter() < until:
+            got = self.inner.recv(timeout=until - time.perf_counter())
+            if got is None:
+                break
+            self._pending.append(got)
+            if got[0] == self.codec.ids["STATUS"]:
+                break
         self._expect_no_reply()
 
     def _with_field(self, frame: Frame, name: str, raw: int) -> Frame:
@@ -491,7 +502,9 @@ class Checker:
         if f.expect == "latched":
             return len(ts) == 1 and ts[0].fault == F["ENVELOPE"] and ts[0].tau == 0
         if f.expect == "restart":
-            boot = [s for s in self._statuses(k, k + 1) if s.last_seq == 0 and s.fault == F["NONE"]]
+            idle = self.l.codec.schema.enums["mode"]["IDLE"]
+            boot = [s for s in self._statuses(k, k + 1)
+                    if s.last_seq == 0 and s.fault == F["NONE"] and s.mode == idle]
             return not ts and bool(boot)
         raise AssertionError(f.expect)
 

@@ -1,0 +1,180 @@
+"""issue 11: `hil run --inject` against the real host-port firmware: every injected fault's
+expected reaction is verified and reported; a device that reacts otherwise fails the run."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from codegen.generate import generate
+from hil.inject import CLASSES, EXPECTED, parse_inject
+from host.config import load_config
+from host.errors import UserError
+
+ACCEPTANCE = "drop=0.01,corrupt=0.001,silence=5.0s+0.1"
+ALL = ("drop=0.005,duplicate=0.005,reorder=0.005,corrupt=0.003,delay=0.002+0.003,delay=@1200+0.06,"
+       "silence=1.5s+0.1,envelope=@800,nonfinite=2.2s,kill=@2600")
+
+
+@pytest.fixture(scope="module")
+def law_dir(tmp_path_factory):
+    return generate(load_config(), tmp_path_factory.mktemp("law"))
+
+
+def hil_run(*argv, json_path=None):
+    cmd = [sys.executable, "-m", "hil.cli", "run", *argv]
+    if json_path is not None:
+        cmd += ["--json", str(json_path)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    rep = json.loads(json_path.read_text()) if json_path is not None and json_path.exists() else None
+    return r, rep
+
+
+def test_acceptance_command_passes_with_every_fault_caught_and_reported(tmp_path):
+    js = tmp_path / "r.json"
+    r, rep = hil_run("paper-stabilize", "--dut", "host", "--link", "serial:pty", "--inject", ACCEPTANCE, json_path=js)
+    assert r.returncode == 0, r.stdout + r.stderr
+    inj = rep["injection"]
+    cls = inj["classes"]
+    assert set(cls) == {"drop", "corrupt", "silence"}
+    assert cls["drop"]["injected"] >= 50 and cls["corrupt"]["injected"] >= 3 and cls["silence"]["injected"] == 1
+    for c in cls.values():
+        assert c["verified"] == c["injected"] and c["failed"] == 0
+    assert inj["unexplained_total"] == 0
+    # injected faults and observed reactions side by side, in the JSON and in the summary
+    f = next(f for f in inj["faults"] if f["class"] == "corrupt")
+    assert f["expected"] == "rejected" and "no TORQUE" in f["observed"] and "STATUS BAD_FRAME" in f["observed"]
+    f = next(f for f in inj["faults"] if f["class"] == "silence")
+    assert f["step"] == 5000 and "STATUS TIMEOUT (last_seq 5000" in f["observed"]
+    assert "reaction(s) verified, 0 unexplained" in r.stdout
+    assert rep["steps"] == 10000 and rep["pass"] is True
+
+
+def test_every_class_against_the_firmware(tmp_path, law_dir):
+    js = tmp_path / "r.json"
+    r, rep = hil_run("paper-stabilize", "--dut", "host", "--law", str(law_dir), "--steps", "3000",
+                     "--inject", ALL, "--inject-seed", "7", json_path=js)
+    assert r.returncode == 0, r.stdout + r.stderr
+    cls = rep["injection"]["classes"]
+    assert set(cls) == set(CLASSES)
+    for name, c in cls.items():
+        assert c["injected"] >= 1 and c["verified"] == c["injected"], (name, c)
+    kinds = {f["expected"] for f in rep["injection"]["faults"]}
+    # both branches of drop/reorder/duplicate and the timeout branch of delay were exercised
+    assert {"incomplete", "no_reply", "rejected", "timeout", "latch_envelope", "latch_rejected", "restart",
+            "normal"} <= kinds
+
+
+def test_same_seed_same_faults(tmp_path, law_dir):
+    reps = []
+    for i in range(2):
+        js = tmp_path / f"r{i}.json"
+        r, rep = hil_run("paper-stabilize", "--dut", "host", "--law", str(law_dir), "--steps", "1500",
+                         "--inject", "drop=0.01,reorder=0.01,duplicate=0.01", "--inject-seed", "3", json_path=js)
+        assert r.returncode == 0, r.stdout
+        reps.append([(f["step"], f["class"], f["detail"]) for f in rep["injection"]["faults"]])
+    assert reps[0] == reps[1] and len(reps[0]) > 10
+    js = tmp_path / "other.json"
+    _, rep = hil_run("paper-stabilize", "--dut", "host", "--law", str(law_dir), "--steps", "1500",
+                     "--inject", "drop=0.01,reorder=0.01,duplicate=0.01", "--inject-seed", "4", json_path=js)
+    assert [(f["step"], f["class"], f["detail"]) for f in rep["injection"]["faults"]] != reps[0]
+
+
+def _misbuilt_law(law_dir, tmp_path, old, new):
+    d = tmp_path / "law-misbuilt"
+    shutil.copytree(law_dir, d)
+    h = d / "uprise_law.h"
+    text = h.read_text()
+    assert old in text
+    h.write_text(text.replace(old, new))
+    return d
+
+
+def test_a_device_without_its_timeout_fails_the_silence_check(tmp_path, law_dir):
+    """Mis-built device: TIMEOUT 1000x too long. The silence then shows no TIMEOUT: exit 1."""
+    import re
+
+    ticks = re.search(r"#define UPRISE_TIMEOUT_TICKS (\d+)u?", (law_dir / "uprise_law.h").read_text())
+    bad = _misbuilt_law(law_dir, tmp_path, ticks.group(0), ticks.group(0).replace(ticks.group(1), "20000"))
+    js = tmp_path / "r.json"
+    r, rep = hil_run("paper-stabilize", "--dut", "host", "--law", str(bad), "--cffi", "off", "--steps", "1200",
+                     "--inject", "silence=1.0s+0.1", json_path=js)
+    assert r.returncode == 1, r.stdout
+    f = rep["injection"]["faults"][0]
+    assert f["class"] == "silence" and f["ok"] is False and "STATUS TIMEOUT" not in f["observed"]
+    assert "without the expected reaction" in rep["failures"][0]
+
+
+def test_a_device_that_runs_incomplete_steps_fails_the_drop_check(tmp_path, law_dir, monkeypatch):
+    """Mis-built firmware (app.c runs the law on a COMMIT whatever arrived): drops are not caught."""
+    from codegen import firmware
+    from hil.cli import main
+
+    fw = tmp_path / "firmware"
+    shutil.copytree(firmware.FIRMWARE_DIR, fw)
+    app = fw / "app" / "app.c"
+    text = app.read_text()
+    assert "if (g.parts != PARTS_ALL) {" in text
+    app.write_text(text.replace("if (g.parts != PARTS_ALL) {", "if (g.parts == 0xFFu) {"))
+    monkeypatch.setattr(firmware, "FIRMWARE_DIR", fw)
+    js = tmp_path / "r.json"
+    rc = main(["run", "paper-stabilize", "--dut", "host", "--law", str(law_dir), "--steps", "1500",
+               "--inject", "drop=0.02", "--json", str(js)])
+    rep = json.loads(js.read_text())
+    assert rc == 1
+    bad = [f for f in rep["injection"]["faults"] if f["ok"] is False]
+    assert bad and all(f["expected"] == "incomplete" for f in bad)
+    assert "TORQUE fault NONE" in bad[0]["observed"]
+
+
+def test_expected_reaction_table():
+    """The promises the checker holds the firmware to (docs/faults.md states the same)."""
+    assert CLASSES == ("drop", "duplicate", "reorder", "corrupt", "delay", "silence", "envelope", "nonfinite", "kill")
+    assert "INCOMPLETE" in EXPECTED["drop"] and "no TORQUE" in EXPECTED["drop"]
+    assert "BAD_FRAME" in EXPECTED["corrupt"] and "rejected" in EXPECTED["corrupt"]
+    assert "TIMEOUT" in EXPECTED["silence"] and "zero torque" in EXPECTED["silence"]
+    assert "latched" in EXPECTED["envelope"] and "cmd=1" in EXPECTED["envelope"]
+    assert "REJECTED" in EXPECTED["nonfinite"]
+    from pathlib import Path
+
+    doc = (Path(__file__).parent.parent / "docs" / "faults.md").read_text()
+    for c in CLASSES:
+        assert f"`{c}`" in doc
+
+
+@pytest.mark.parametrize("spec,message", [
+    ("bogus=0.1", r"unknown class 'bogus'"),
+    ("drop", r"needs a value"),
+    ("drop=2", r"rate must be in \(0, 1\]"),
+    ("drop=nan", r"rate must be finite"),
+    ("drop=x", r"rate 'x' is not a number"),
+    ("silence=0.1", r"silence needs a duration"),
+    ("silence=0.01+0.1", r"silence is at a time or step"),
+    ("delay=@5", r"delay needs a duration"),
+    ("delay=@5+20", r"duration must be in \(0, 10\] s"),
+    ("drop=@0", r"step 0 is the reset step"),
+    ("drop=@9-3", r"is empty"),
+    ("kill=1.0s+2", r"kill takes no duration"),
+])
+def test_bad_inject_spec(spec, message):
+    with pytest.raises(UserError, match=message) as err:
+        parse_inject(spec)
+    assert "\n" not in str(err.value) and str(err.value).startswith("--inject ")
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--dut", "host", "--inject", "silence=1.0s+0.01"], "less than twice the device's TIMEOUT"),
+    (["--dut", "host", "--inject", "drop=0.1", "--realtime"], "runs in lockstep"),
+    (["--dut", "reference", "--inject", "drop=0.1"], "the reference DUT has no firmware"),
+    (["--dut", "board", "--link", "virtual:inj", "--inject", "corrupt=0.1"], "corrupt: needs a serial link"),
+    (["--dut", "board", "--link", "virtual:inj", "--inject", "kill=@3"], "kill: needs --dut host"),
+])
+def test_bad_inject_use_is_one_line(argv, message, law_dir):
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "paper-stabilize", "--law", str(law_dir),
+                        "--steps", "10", *argv], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    err = [ln for ln in r.stderr.splitlines() if ln.startswith("hil: error:")]
+    assert len(err) == 1 and message in err[0], r.stderr
