@@ -23,6 +23,7 @@
 #include <linux/can/raw.h>
 
 #include "app.h"
+#include "canframe.h"
 #include "serlink.h"
 #include "uprise_law.h"
 #include "uprise_proto.h"
@@ -217,10 +218,7 @@ static void handle_rx(void)
             if (n < 0) {
                 return;
             }
-            int ok_size = n == (ssize_t)CAN_MTU || (g_can_fd && n == (ssize_t)CANFD_MTU);
-            size_t max_len = (n == (ssize_t)CANFD_MTU) ? (size_t)CANFD_MAX_DLEN : (size_t)CAN_MAX_DLEN;
-            if (!ok_size || (f.can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG)) != 0u ||
-                f.len > max_len) {
+            if (!canframe_accept((long)n, f.can_id, f.len, g_can_fd)) {
                 app_on_bad_frame();
                 continue;
             }

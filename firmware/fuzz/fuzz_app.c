@@ -1,0 +1,45 @@
+/* The application's frame handling (the CAN path: any id, any length up to 64, STATE_FD)
+ * and its tick: an op stream, every reply and the drive torque checked by the shadow model.
+ * Ids are drawn mostly from the protocol's own so that valid steps happen often. */
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "app.h"
+#include "shadow.h"
+#include "uprise_proto.h"
+
+int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
+{
+    static const uint32_t ids[8] = {UPRISE_ID_STATE_X, UPRISE_ID_STATE_TH, UPRISE_ID_REF_X, UPRISE_ID_REF_A,
+                                    UPRISE_ID_COMMIT, UPRISE_ID_STATE_FD, UPRISE_ID_TORQUE, 0u};
+    size_t i = 0;
+    shadow_reset();
+    while (i < size) {
+        uint8_t op = data[i++];
+        if ((op & 0xC0u) == 0xC0u) {          /* 1..64 ticks */
+            for (unsigned t = 0; t <= (op & 0x3Fu); t++) shadow_tick();
+            continue;
+        }
+        uint32_t id = ids[op & 7u];
+        if (id == 0u) {                       /* any 11-bit id */
+            if (i + 2 > size) break;
+            id = (uint32_t)(data[i] | (data[i + 1] << 8)) & 0x7FFu;
+            i += 2;
+        }
+        uint8_t len;
+        if ((op & 0x38u) == 0u) {             /* mostly the right length */
+            len = id == UPRISE_ID_STATE_FD ? 48u : 8u;
+        } else {
+            if (i >= size) break;
+            len = (uint8_t)(data[i++] % 65u);
+        }
+        uint8_t buf[64];
+        memset(buf, 0, sizeof buf);
+        size_t take = size - i < len ? size - i : len;
+        memcpy(buf, data + i, take);
+        i += take;
+        app_on_frame(id, buf, len);
+    }
+    return 0;
+}

@@ -1,0 +1,204 @@
+#include "shadow.h"
+
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "app.h"
+#include "uprise_law.h"
+#include "uprise_proto.h"
+
+void real_app_on_frame(uint32_t id, const uint8_t *data, uint8_t len);
+void real_app_on_bad_frame(void);
+
+unsigned shadow_torques, shadow_statuses, shadow_bad_frames;
+void (*shadow_forward)(uint32_t id, const uint8_t *data, uint8_t len);
+shadow_rec_t shadow_log[SHADOW_LOG_MAX];
+size_t shadow_log_len;
+
+static struct {
+    uint8_t parts;         /* bit per part id received valid since the last COMMIT */
+    int32_t in[8];         /* x xdot theta thetadot x_d xdot_d xddot_d phi */
+    int latched;           /* a fault that only cmd = 1 clears */
+    int in_step;           /* a COMMIT / STATE_FD is being handled */
+    int step_ok;           /* ... and its step is valid and fresh */
+    uint16_t step_seq;
+    int last_ok;           /* the last step handled was valid */
+    uint32_t ticks_since_ok;
+} m;
+
+void shadow_fail(const char *what)
+{
+    fprintf(stderr, "SHADOW: %s\n", what);
+    abort();
+}
+
+static int32_t get_i32(const uint8_t *d)
+{
+    return (int32_t)((uint32_t)d[0] | ((uint32_t)d[1] << 8) | ((uint32_t)d[2] << 16) | ((uint32_t)d[3] << 24));
+}
+
+static int64_t mag(int32_t v) { return v < 0 ? -(int64_t)v : (int64_t)v; }
+
+/* The envelope as the configuration states it (docs/fixed-point.md), not as the law codes it. */
+static int in_envelope(const int32_t *v)
+{
+    static const int64_t env[8] = {UPRISE_ENV_X, UPRISE_ENV_XDOT, UPRISE_ENV_THETA, UPRISE_ENV_THETADOT,
+                                   UPRISE_ENV_X_D, UPRISE_ENV_XDOT_D, UPRISE_ENV_XDDOT_D, UPRISE_ENV_PHI};
+    for (int i = 0; i < 8; i++) {
+        if (v[i] == INT32_MIN || mag(v[i]) > env[i]) {
+            return 0;
+        }
+    }
+    int64_t e = (int64_t)v[0] - (int64_t)v[4];
+    return (e < 0 ? -e : e) <= (int64_t)UPRISE_ENV_X_ERR;
+}
+
+/* One complete step with these inputs and cmd: does it entitle the app to a torque? */
+static void begin_step(const int32_t *in, uint8_t cmd, uint16_t seq)
+{
+    if (cmd == UPRISE_CMD_RESET) {
+        m.latched = 0;
+    }
+    int ok = in_envelope(in) && mag(in[2]) <= (int64_t)UPRISE_THETA_FALL;
+    if (!ok) {
+        m.latched = 1;
+    }
+    m.in_step = 1;
+    m.step_ok = ok && !m.latched;
+    m.step_seq = seq;
+}
+
+static void end_step(void)
+{
+    m.in_step = 0;
+    m.last_ok = m.step_ok;
+    if (m.step_ok) {
+        m.ticks_since_ok = 0;
+    }
+}
+
+void app_on_bad_frame(void)
+{
+    shadow_bad_frames++;
+    real_app_on_bad_frame();
+}
+
+void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
+{
+    if (shadow_log_len < SHADOW_LOG_MAX) {
+        shadow_rec_t *r = &shadow_log[shadow_log_len++];
+        r->id = id;
+        r->len = len;
+        memcpy(r->data, data, len > 64u ? 64u : len);
+    }
+    int part = -1;
+    switch (id) {
+    case UPRISE_ID_STATE_X: part = 0; break;
+    case UPRISE_ID_STATE_TH: part = 1; break;
+    case UPRISE_ID_REF_X: part = 2; break;
+    case UPRISE_ID_REF_A: part = 3; break;
+    default: break;
+    }
+    if (part >= 0 && len == 8u) {
+        m.parts |= (uint8_t)(1u << part);
+        m.in[2 * part] = get_i32(data);
+        m.in[2 * part + 1] = get_i32(data + 4);
+        real_app_on_frame(id, data, len);
+        return;
+    }
+    if (id == UPRISE_ID_COMMIT && len == 8u && data[2] <= 1u) {
+        uint16_t seq = (uint16_t)(data[0] | (data[1] << 8));
+        if (m.parts == 0xFu) {
+            begin_step(m.in, data[2], seq);
+        } else {              /* INCOMPLETE: no torque, nothing latched or cleared */
+            m.in_step = 1;
+            m.step_ok = 0;
+            m.step_seq = seq;
+        }
+        m.parts = 0;
+        real_app_on_frame(id, data, len);
+        end_step();
+        return;
+    }
+    if (id == UPRISE_ID_STATE_FD && len == 48u) {
+        int zero = 1;
+        for (unsigned i = 35u; i < 48u; i++) {
+            zero &= data[i] == 0u;
+        }
+        if (zero && data[34] <= 1u) {
+            int32_t in[8];
+            for (int i = 0; i < 8; i++) {
+                in[i] = get_i32(data + 4 * i);
+            }
+            m.parts = 0;
+            begin_step(in, data[34], (uint16_t)(data[32] | (data[33] << 8)));
+            real_app_on_frame(id, data, len);
+            end_step();
+            return;
+        }
+    }
+    real_app_on_frame(id, data, len);   /* anything else must change nothing torque-wise */
+}
+
+void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
+{
+    if (len != 8u) {
+        shadow_fail("reply of a length other than 8");
+    }
+    if (id == UPRISE_ID_TORQUE) {
+        shadow_torques++;
+        uint16_t seq = (uint16_t)(data[0] | (data[1] << 8));
+        uint8_t fault = data[3];
+        int32_t tau = get_i32(data + 4);
+        if (mag(tau) > (int64_t)UPRISE_TAU_LIMIT) {
+            shadow_fail("S2: |tau| beyond UPRISE_TAU_LIMIT");
+        }
+        if (fault != 0u && tau != 0) {
+            shadow_fail("S2: non-zero tau with a fault");
+        }
+        if (!m.in_step) {
+            shadow_fail("S1: TORQUE outside the handling of a COMMIT");
+        }
+        if (seq != m.step_seq) {
+            shadow_fail("S1: TORQUE seq is not the COMMIT's");
+        }
+        if (tau != 0 && !m.step_ok) {
+            shadow_fail("S1: non-zero torque without a valid, fresh step");
+        }
+    } else if (id == UPRISE_ID_STATUS) {
+        shadow_statuses++;
+    } else {
+        shadow_fail("reply with an unknown id");
+    }
+    if (shadow_forward != 0) {
+        shadow_forward(id, data, len);
+    }
+}
+
+void shadow_tick(void)
+{
+    app_on_tick();
+    if (m.ticks_since_ok < 0xFFFFFFFFu) {
+        m.ticks_since_ok++;
+    }
+    int32_t cmd = app_torque_command();
+    if (cmd != 0 && !m.last_ok) {
+        shadow_fail("S3: drive torque without a valid last step");
+    }
+    if (cmd != 0 && m.ticks_since_ok >= UPRISE_TIMEOUT_TICKS) {
+        shadow_fail("S3: drive torque after TIMEOUT ticks without a valid step");
+    }
+    if (mag(cmd) > (int64_t)UPRISE_TAU_LIMIT) {
+        shadow_fail("S2: drive torque beyond the limit");
+    }
+}
+
+void shadow_reset(void)
+{
+    memset(&m, 0, sizeof m);
+    m.ticks_since_ok = 0xFFFFFFFFu;
+    shadow_torques = shadow_statuses = shadow_bad_frames = 0u;
+    shadow_log_len = 0u;
+    app_init(0u);
+}
