@@ -16,7 +16,8 @@ size_t cobs_encode(const uint8_t *src, size_t len, uint8_t *dst, size_t cap)
         } else {
             dst[out++] = src[i];
             code++;
-            if (code == 0xFFu) { /* a full 254-byte block: no implied zero after it */
+            if (code == 0xFFu && i + 1u < len) { /* a full 254-byte block: no implied zero after it;
+                                                   * at the very end no empty block (canonical form) */
                 dst[code_pos] = code;
                 code_pos = out++;
                 code = 1u;
