@@ -178,3 +178,30 @@ def test_bad_inject_use_is_one_line(argv, message, law_dir):
     assert r.returncode == 2, r.stdout + r.stderr
     err = [ln for ln in r.stderr.splitlines() if ln.startswith("hil: error:")]
     assert len(err) == 1 and message in err[0], r.stderr
+
+
+def _has_vcan0() -> bool:
+    from hil.links import parse_link
+
+    try:
+        with parse_link("socketcan:vcan0"):
+            return True
+    except Exception:  # noqa: BLE001 -- any failure means: not here
+        return False
+
+
+@pytest.mark.vcan
+@pytest.mark.parametrize("link,spec", [
+    ("socketcan:vcan0", "drop=0.01,duplicate=0.01,reorder=0.01,silence=0.8s+0.1,envelope=@1200,nonfinite=@1500"),
+    ("socketcan:vcan0,fd", "drop=0.01,duplicate=0.01,delay=@900+0.06,envelope=@1200"),
+], ids=["classic", "fd"])
+def test_inject_over_vcan0(tmp_path, law_dir, link, spec):
+    if not _has_vcan0():
+        pytest.skip("no vcan0 here: run inside `python3 -m hil.vcan -- pytest -m vcan` (./run test does)")
+    js = tmp_path / "r.json"
+    r, rep = hil_run("paper-stabilize", "--dut", "host", "--link", link, "--law", str(law_dir), "--steps", "2000",
+                     "--inject", spec, json_path=js)
+    assert r.returncode == 0, r.stdout + r.stderr
+    inj = rep["injection"]
+    assert inj["unexplained_total"] == 0 and inj["injected_total"] >= 10
+    assert all(c["verified"] == c["injected"] >= 1 for c in inj["classes"].values()), inj["classes"]

@@ -85,7 +85,7 @@ DEFECTS = [
             "tests/test_inject.py::test_every_class_against_the_firmware"),
            "any COMMIT clears a latched fault (fuzz shadow S1, --inject envelope)"),
     Defect("serlink-crc", "firmware/common/serlink.c",
-           "if (crc != crc16_ccitt_false(raw, plen) || plen > SERLINK_MAX_PAYLOAD", "if (plen > SERLINK_MAX_PAYLOAD",
+           "if (crc != crc16_ccitt_false(raw, plen) ||", "if ((crc ^ crc16_ccitt_false(raw, plen)) > 0xFFFFu ||",
            ("tests/test_fuzz.py::test_bounded_fuzz_finds_nothing[serlink]",
             "tests/test_inject.py::test_acceptance_command_passes_with_every_fault_caught_and_reported"),
            "the serial link stops checking the CRC (fuzz differential, --inject corrupt)"),
@@ -124,7 +124,10 @@ def _pytest(repo: Path, tests: tuple[str, ...]) -> tuple[int, float, str]:
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests],
                        cwd=repo, capture_output=True, text=True)
     lines = [ln for ln in r.stdout.splitlines() if ln.strip()]
-    return r.returncode, time.monotonic() - t0, lines[-1] if lines else r.stderr.strip()[-200:]
+    last = lines[-1] if lines else r.stderr.strip()[-200:]
+    if " error" in last:         # a build or collection error is not a test catching the defect
+        return 0, time.monotonic() - t0, f"{last} (an ERROR, not a failed test: make the defect compile)"
+    return r.returncode, time.monotonic() - t0, last
 
 
 def main(argv=None) -> int:
