@@ -42,7 +42,8 @@ from host.errors import UserError
 EXPECTED = {
     "drop": "a part lost: TORQUE fault INCOMPLETE, tau 0; COMMIT lost: no TORQUE; next step normal",
     "duplicate": "a part twice: normal TORQUE; COMMIT twice: normal TORQUE, then a second TORQUE (same seq) "
-                 "INCOMPLETE with tau 0; next step normal",
+                 "INCOMPLETE with tau 0; STATE_FD twice (a whole step each): two equal normal TORQUEs; "
+                 "next step normal",
     "reorder": "COMMIT still last: normal TORQUE; COMMIT before a part: TORQUE INCOMPLETE, tau 0; next step normal",
     "corrupt": "packet rejected whole (CRC/COBS): no TORQUE, STATUS BAD_FRAME with bad_frames counted; "
                "next step normal",
@@ -279,8 +280,8 @@ class InjectingLink(Link):
         i = self.rng.randrange(len(frames))
         name = self.codec.message(frames[i][0]).name
         out = frames[:i + 1] + [frames[i]] + frames[i + 1:]
-        is_commit = frames[i][0] in (self._commit, self._fd_id)
-        self._add(k, "duplicate", "dup_commit" if is_commit else "normal", f"{name} sent twice")
+        kind = "dup_fd" if frames[i][0] == self._fd_id else "dup_commit" if frames[i][0] == self._commit else "normal"
+        self._add(k, "duplicate", kind, f"{name} sent twice")
         self.inner.send_frames(out)
 
     def _do_reorder(self, k, it, frames):
@@ -438,7 +439,7 @@ class Checker:
     EXPLAINS = {
         "normal": set(), "timeout_or_normal": set(), "timeout": set(),
         "incomplete": {"bit_mismatch"}, "no_reply": {"no_reply"}, "rejected": {"no_reply"},
-        "restart": {"no_reply"}, "dup_commit": set(),
+        "restart": {"no_reply"}, "dup_commit": set(), "dup_fd": set(),
         "latch_envelope": {"bit_mismatch"}, "latch_rejected": {"bit_mismatch"}, "latched": {"bit_mismatch"},
         "reset": set(),
     }
@@ -495,6 +496,8 @@ class Checker:
         if f.expect == "dup_commit":
             return (len(ts) == 2 and ts[0].fault == F["NONE"] and ts[1].fault == F["INCOMPLETE"]
                     and ts[1].tau == 0)
+        if f.expect == "dup_fd":
+            return len(ts) == 2 and ts[0].fault == ts[1].fault == F["NONE"] and ts[0].tau == ts[1].tau
         if f.expect in ("latch_envelope", "latch_rejected"):
             want = 0x2 | (0x4 if f.expect == "latch_rejected" else 0)
             return (len(ts) == 1 and ts[0].fault == F["ENVELOPE"] and ts[0].tau == 0
@@ -536,7 +539,7 @@ class Checker:
             if exp is not None:
                 allowed |= self.EXPLAINS[exp.expect]
             prev = l.expect.get(k - 1)
-            if prev is not None and prev.expect in ("dup_commit", "no_reply", "rejected", "restart"):
+            if prev is not None and prev.expect in ("dup_commit", "dup_fd", "no_reply", "rejected", "restart"):
                 allowed.add("stale_seq")
             for kind, detail in l.events.get(k, []):
                 if kind not in allowed:
