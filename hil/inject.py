@@ -27,13 +27,12 @@ from __future__ import annotations
 import collections
 import math
 import random
-import signal
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 from hil.codec import LAW_INPUTS, REQUEST_MESSAGE_FD, Codec, Status, Torque
-from hil.links import Frame, Link, LinkError
+from hil.links import Frame, Link
 from host.errors import UserError
 
 # Class -> (expected reaction of the firmware, as stated in docs/faults.md). The checker below
@@ -629,14 +628,5 @@ def summary_lines(inj: dict) -> list[str]:
     return lines
 
 
-def kill_pid(pid: int) -> None:
-    import os
-
-    try:
-        os.kill(pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
-
-
-__all__ = ["CLASSES", "EXPECTED", "DeviceControl", "InjectingLink", "LinkError", "Plan", "make_runner",
-           "parse_inject", "summary_lines"]
+__all__ = ["CLASSES", "EXPECTED", "DeviceControl", "InjectingLink", "Plan", "make_runner", "parse_inject",
+           "summary_lines"]

@@ -23,6 +23,8 @@ def warn(message: str) -> None:
 def one_line_warnings(prog: str) -> None:
     """CLI mains: print InputWarnings as ``prog: warning: ...`` (one line, no source location)."""
     previous = warnings.showwarning
+    if getattr(previous, "uprise_prog", None) == prog:     # installed already (main() called again)
+        return
 
     def show(message, category, filename, lineno, file=None, line=None):
         if issubclass(category, InputWarning):
@@ -30,5 +32,6 @@ def one_line_warnings(prog: str) -> None:
         else:
             previous(message, category, filename, lineno, file, line)
 
+    show.uprise_prog = prog
     warnings.showwarning = show
     warnings.simplefilter("default", InputWarning)

@@ -54,7 +54,7 @@ def domain_check(state, phi: float, t: float) -> str | None:
         return f"diverged at t = {t:.4f} s (non-finite state x, xdot, theta, thetadot = {', '.join(f'{v:g}' for v in state)})"
     psi = state[2] + phi
     if abs(psi) >= math.pi / 2:
-        return f"fell at t = {t:.4f} s (|theta + phi| = {abs(psi):.3f} rad reached pi/2: the robot lies on the slope)"
+        return f"fell at t = {t:.4f} s (|theta + phi| = {abs(psi):.3g} rad reached pi/2: the robot lies on the slope)"
     return None
 
 

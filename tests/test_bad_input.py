@@ -98,17 +98,23 @@ def test_huge_disturbance_warns():
         scenario_from_mapping(raw, name="s")
 
 
-def test_duration_guard_allocates_nothing():
-    """duration = 1e6 s is refused while loading: no trace array is ever allocated (it was 7.45 GiB)."""
+def test_duration_guard_under_a_memory_limit(tmp_path):
+    """duration = 1e6 s is refused while loading, so even under a 1.5 GiB address-space limit it is
+    the one-line error, not a numpy MemoryError (the trace was allocated up front: 7.45 GiB)."""
     import resource
 
-    raw = _sc()
-    raw["duration"] = 1.0e6
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    with pytest.raises(UserError, match="the limit is"):
-        scenario_from_mapping(raw, name="s")
-    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 50_000   # kB
-    assert MAX_STEPS == 2_000_000
+    sc = tmp_path / "long.toml"
+    sc.write_text((SCENARIO_DIR / "paper-stabilize.toml").read_text().replace("duration = 10.0", "duration = 1.0e6"))
+    assert "duration = 1.0e6" in sc.read_text()
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (3 << 29, 3 << 29))
+
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "sim", str(sc), "--quiet"], capture_output=True, text=True,
+                       timeout=120, preexec_fn=limit)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert r.stderr == (f"hil: error: long: duration: 1e+06 s is 1,000,000,000 control steps at 1000 Hz; the limit "
+                        f"is {MAX_STEPS:,} (about 0.5 kB of trace per step)\n")
 
 
 DIVERGING = """config = "paper"

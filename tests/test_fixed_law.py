@@ -56,7 +56,8 @@ def test_random_envelope_states(law, ref, cfg):
     assert worst <= law.error_bound          # the static bound holds on every sample
     # SATURATED exactly when the reference clips (away from the limit by more than the bound)
     lim = cfg.limits.torque
-    unclipped = make_controller(cfg.replace(limits={"torque": 1e9}), "tss").torque(*law.dequantize(raw).T)
+    # the largest limit a configuration may have (host.config.MAX_TORQUE): unclipped as far as "> lim" goes
+    unclipped = make_controller(cfg.replace(limits={"torque": 1e4}), "tss").torque(*law.dequantize(raw).T)
     clear = np.abs(np.abs(unclipped) - lim) > 2 * law.error_bound
     assert np.array_equal((flags[clear] & FLAG_SATURATED) != 0, np.abs(unclipped[clear]) > lim)
     assert np.all(np.abs(tau) <= law.tau_limit_raw)
