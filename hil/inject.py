@@ -196,6 +196,10 @@ class InjectingLink(Link):
         self.skipped = collections.Counter()         # faults drawn on a blocked step
         self._pending: collections.deque[Frame] = collections.deque()
         self._no_reply_until: float | None = None
+        self._planned: Item | None = None
+        self._planned_for = -1
+        self._pause_after: tuple[int, float] | None = None   # (seq of the TORQUE to pause after, s)
+        self._paused_for = -1                                 # the step whose pause is done
         self._commit = codec.ids["COMMIT"]
         self._fd_id = codec.ids[REQUEST_MESSAGE_FD]
         self._fault_code = codec.schema.enums["fault"]
@@ -251,11 +255,18 @@ class InjectingLink(Link):
         self._no_reply_until = None
         if k in self.reset_at:
             frames = [self._with_cmd(f, 1) for f in frames]
-        it = self._draw(k)
-        if it is None:
+        it = self._planned if self._planned_for == k else self._draw(k)
+        if it is not None:
+            getattr(self, f"_do_{it.cls}")(k, it, frames)
+        else:
             self.inner.send_frames(frames)
-            return
-        getattr(self, f"_do_{it.cls}")(k, it, frames)
+        # One step ahead, so that a pause (delay, silence) before step k+1 can be made while the
+        # runner is still receiving step k's TORQUE: the runner's reply timeout for step k+1 then
+        # starts after the pause, whatever its length (the same draws in the same order).
+        self._planned, self._planned_for = self._draw(k + 1), k + 1
+        self._pause_after = None
+        if self._planned is not None and self._planned.cls in ("delay", "silence"):
+            self._pause_after = ((k + 1) & 0xFFFF, self._planned.duration)
 
     def _expect_no_reply(self) -> None:
         self._no_reply_until = time.perf_counter() + NO_REPLY_GRACE
@@ -329,12 +340,14 @@ class InjectingLink(Link):
         d, tmo = it.duration, self.device_timeout
         expect = "normal" if d <= 0.5 * tmo else "timeout" if d >= 2 * tmo else "timeout_or_normal"
         self._add(k, "delay", expect, f"frames held back {d * 1e3:g} ms (device TIMEOUT {tmo * 1e3:g} ms)")
-        self._pause(d)
+        if self._paused_for != k:           # the previous step's TORQUE never came: pause here
+            self._pause(d)
         self.inner.send_frames(frames)
 
     def _do_silence(self, k, it, frames):
         self._add(k, "silence", "timeout", f"nothing sent for {it.duration:g} s before this step")
-        self._pause(it.duration)
+        if self._paused_for != k:
+            self._pause(it.duration)
         self.inner.send_frames(frames)
 
     def _state_fault(self, k, frames, cls: str, field_name: str, raw: int, expect: str, detail: str):
@@ -412,6 +425,12 @@ class InjectingLink(Link):
                 msg = None                 # the runner counts it as a bad frame
             if isinstance(msg, Torque):
                 self.seen[max(self.step, 0)].torques.append(msg)
+                if self._pause_after is not None and msg.seq == (self.step + 1) & 0xFFFF:
+                    # the last TORQUE before a planned pause: make the pause now (see _send)
+                    _, seconds = self._pause_after
+                    self._pause_after = None
+                    self._paused_for = self.step + 1
+                    self._pause(seconds)
             elif isinstance(msg, Status):
                 self.seen[max(self.step, 0)].statuses.append(msg)
         return got

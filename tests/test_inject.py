@@ -205,3 +205,17 @@ def test_inject_over_vcan0(tmp_path, law_dir, link, spec):
     inj = rep["injection"]
     assert inj["unexplained_total"] == 0 and inj["injected_total"] >= 10
     assert all(c["verified"] == c["injected"] >= 1 for c in inj["classes"].values()), inj["classes"]
+
+
+@pytest.mark.qemu
+def test_inject_against_the_stm32_image_in_qemu(tmp_path):
+    """The STM32F405 image (TIMEOUT 250 ms there): drops, corrupted bytes on its USART, a silence."""
+    if shutil.which("qemu-system-arm") is None or shutil.which("arm-none-eabi-gcc") is None:
+        pytest.skip("needs qemu-system-arm and arm-none-eabi-gcc")
+    js = tmp_path / "r.json"
+    r, rep = hil_run("paper-stabilize", "--dut", "qemu", "--steps", "1500",
+                     "--inject", "drop=0.01,corrupt=0.005,silence=1.0s+0.6", json_path=js)
+    assert r.returncode == 0, r.stdout + r.stderr
+    cls = rep["injection"]["classes"]
+    assert cls["silence"]["verified"] == 1 and cls["corrupt"]["verified"] == cls["corrupt"]["injected"] >= 2
+    assert rep["injection"]["unexplained_total"] == 0
