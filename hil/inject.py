@@ -44,8 +44,8 @@ EXPECTED = {
                  "INCOMPLETE with tau 0; STATE_FD twice (a whole step each): two equal normal TORQUEs; "
                  "next step normal",
     "reorder": "COMMIT still last: normal TORQUE; COMMIT before a part: TORQUE INCOMPLETE, tau 0; next step normal",
-    "corrupt": "packet rejected whole (CRC/COBS): no TORQUE, STATUS BAD_FRAME with bad_frames counted; "
-               "next step normal",
+    "corrupt": "packet rejected whole (CRC/COBS): no TORQUE, STATUS BAD_FRAME with bad_frames counted (while a "
+               "TIMEOUT is current: TIMEOUT stays, the packet is counted in a later STATUS); next step normal",
     "delay": "shorter than half the TIMEOUT: normal TORQUE; longer than twice the TIMEOUT: STATUS TIMEOUT "
              "during the delay, then a normal TORQUE (the late step clears it)",
     "silence": "STATUS TIMEOUT (zero torque) during the silence, last_seq = the step before; the next step "
@@ -309,12 +309,11 @@ class InjectingLink(Link):
 
         def write(data, _write=port.write):
             buf = bytearray(data)
-            # the last byte is the 0x00 delimiter: flipping it only merges two packets (still caught)
-            for _ in range(nbits):
-                pos = self.rng.randrange(len(buf) - 1)
-                bit = self.rng.randrange(8)
-                buf[pos] ^= 1 << bit
-                flips.append(f"byte {pos} bit {bit}")
+            # distinct bits (flipping one twice is no fault); not in the last byte, the 0x00
+            # delimiter (flipping it only merges two packets, which is caught as well)
+            for b in sorted(self.rng.sample(range((len(buf) - 1) * 8), nbits)):
+                buf[b // 8] ^= 1 << (b % 8)
+                flips.append(f"byte {b // 8} bit {b % 8}")
             return _write(bytes(buf))
 
         port.write = write
@@ -508,9 +507,15 @@ class Checker:
         if f.expect == "no_reply":
             return not ts
         if f.expect == "rejected":
-            before = [s.bad_frames for s in self._statuses(0, k - 1)][-1:] or [None]
+            before = ([s.bad_frames for s in self._statuses(0, k - 1)][-1:] or [-1])[0]
             bad = [s for s in self._statuses(k, k + 1) if s.fault == F["BAD_FRAME"]]
-            return not ts and bool(bad) and (before[0] is None or bad[0].bad_frames != before[0])
+            if bad:
+                return not ts and bad[0].bad_frames != before
+            # A TIMEOUT already current (a pause on our side) stays the reported cause: the packet is
+            # then only counted, seen in a later STATUS (docs/firmware.md: garbage does not mask TIMEOUT).
+            in_timeout = any(s.fault == F["TIMEOUT"] for s in self._statuses(max(0, k - 2), k + 1))
+            later = [s.bad_frames for j in range(k, self.n + 1) for s in self.l.seen.get(j, Seen()).statuses]
+            return not ts and in_timeout and any(((c - before) & 0xFFFF) >= 1 for c in later)
         if f.expect == "dup_commit":
             return (len(ts) == 2 and ts[0].fault == F["NONE"] and ts[1].fault == F["INCOMPLETE"]
                     and ts[1].tau == 0)

@@ -219,3 +219,43 @@ def test_inject_against_the_stm32_image_in_qemu(tmp_path):
     cls = rep["injection"]["classes"]
     assert cls["silence"]["verified"] == 1 and cls["corrupt"]["verified"] == cls["corrupt"]["injected"] >= 2
     assert rep["injection"]["unexplained_total"] == 0
+
+
+def _checker_link():
+    from codegen.numeric import wire_formats
+    from hil.codec import Codec
+    from hil.inject import InjectingLink
+    from hil.links import Link
+
+    class Null(Link):
+        ser = None
+
+        def _send(self, frames):
+            pass
+
+        def _recv(self, timeout):
+            return None
+
+    codec = Codec(wire_formats(load_config()))
+    return InjectingLink(Null("null"), parse_inject("corrupt=0.5"), codec, dt=1e-3, device_timeout=0.02), codec
+
+
+@pytest.mark.parametrize("later_count,ok", [(4, True), (3, False)])
+def test_corrupt_while_a_timeout_is_current_is_judged_by_the_counter(later_count, ok):
+    """A pause on our side left the device in TIMEOUT; a corrupted packet then does not change the
+    reported fault (garbage does not mask TIMEOUT), it is only counted: the verdict follows the counter,
+    not the load that caused the TIMEOUT."""
+    from hil.codec import Status, Torque
+    from hil.inject import Fault
+
+    lk, codec = _checker_link()
+    F = codec.schema.enums["fault"]
+    f = Fault(5, "corrupt", "rejected", "test")
+    lk.faults, lk.expect = [f], {5: f}
+    for k in range(5):
+        lk.seen[k].torques.append(Torque(seq=k + 1, flags=0, fault=0, tau=1))
+    lk.seen[4].statuses.append(Status(fault=F["TIMEOUT"], mode=2, last_seq=5, rx_frames=20, bad_frames=3))
+    lk.seen[6].torques.append(Torque(seq=7, flags=0, fault=0, tau=1))
+    lk.seen[6].statuses.append(Status(fault=F["NONE"], mode=1, last_seq=7, rx_frames=30, bad_frames=later_count))
+    faults, unexplained = lk.evaluate(7)
+    assert faults[0].ok is ok and unexplained == []
