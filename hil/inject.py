@@ -52,8 +52,9 @@ EXPECTED = {
                "is normal again (TIMEOUT clears itself)",
     "envelope": "TORQUE fault ENVELOPE, flag ENVELOPE, tau 0; latched (fault ENVELOPE, tau 0) on every step "
                 "until a COMMIT cmd=1 (sent 5 steps later), then normal",
-    "nonfinite": "an input INT32_MIN (the wire's no-value): TORQUE fault ENVELOPE, flags ENVELOPE|REJECTED, "
-                 "tau 0; latched until COMMIT cmd=1 (5 steps later), then normal",
+    "nonfinite": "an input INT32_MIN (the wire's no-value): TORQUE fault ENVELOPE (FALL when it is theta: the "
+                 "fall is checked first), flags ENVELOPE|REJECTED, tau 0; latched until COMMIT cmd=1 (5 steps "
+                 "later), then normal",
     "kill": "the device is killed and restarted: no TORQUE for that step; the new device boots (STATUS "
             "fault NONE, mode IDLE, last_seq 0) and the next step is normal",
 }
@@ -351,9 +352,11 @@ class InjectingLink(Link):
 
     def _state_fault(self, k, frames, cls: str, field_name: str, raw: int, expect: str, detail: str):
         out = [self._with_field(f, field_name, raw) for f in frames]
-        self._add(k, cls, expect, detail, block=LATCH_STEPS + 1)
+        # |theta| beyond THETA_FALL (INT32_MIN is) latches FALL: the firmware checks the fall first
+        fall = field_name == "theta"
+        self._add(k, cls, expect + ("_fall" if fall else ""), detail, block=LATCH_STEPS + 1)
         for j in range(k + 1, k + LATCH_STEPS):
-            self.expect[j] = Fault(j, cls, "latched", f"latched since step {k}")
+            self.expect[j] = Fault(j, cls, "latched_fall" if fall else "latched", f"latched since step {k}")
         self.reset_at.add(k + LATCH_STEPS)
         self.expect[k + LATCH_STEPS] = Fault(k + LATCH_STEPS, cls, "reset", f"COMMIT cmd=1 after the latch of step {k}")
         self.inner.send_frames(out)
@@ -458,6 +461,7 @@ class Checker:
         "incomplete": {"bit_mismatch"}, "no_reply": {"no_reply"}, "rejected": {"no_reply"},
         "restart": {"no_reply"}, "dup_commit": set(), "dup_fd": set(),
         "latch_envelope": {"bit_mismatch"}, "latch_rejected": {"bit_mismatch"}, "latched": {"bit_mismatch"},
+        "latch_rejected_fall": {"bit_mismatch"}, "latched_fall": {"bit_mismatch"},
         "reset": set(),
     }
     # faults: judged from the replies themselves; lateness is not what injection tests (lockstep
@@ -521,12 +525,12 @@ class Checker:
                     and ts[1].tau == 0)
         if f.expect == "dup_fd":
             return len(ts) == 2 and ts[0].fault == ts[1].fault == F["NONE"] and ts[0].tau == ts[1].tau
-        if f.expect in ("latch_envelope", "latch_rejected"):
-            want = 0x2 | (0x4 if f.expect == "latch_rejected" else 0)
-            return (len(ts) == 1 and ts[0].fault == F["ENVELOPE"] and ts[0].tau == 0
-                    and (ts[0].flags & want) == want)
-        if f.expect == "latched":
-            return len(ts) == 1 and ts[0].fault == F["ENVELOPE"] and ts[0].tau == 0
+        code = F["FALL"] if f.expect.endswith("_fall") else F["ENVELOPE"]
+        if f.expect.startswith(("latch_envelope", "latch_rejected")):
+            want = 0x2 | (0x4 if f.expect.startswith("latch_rejected") else 0)
+            return len(ts) == 1 and ts[0].fault == code and ts[0].tau == 0 and (ts[0].flags & want) == want
+        if f.expect.startswith("latched"):
+            return len(ts) == 1 and ts[0].fault == code and ts[0].tau == 0
         if f.expect == "restart":
             idle = self.l.codec.schema.enums["mode"]["IDLE"]
             boot = [s for s in self._statuses(k, k + 1)
@@ -544,13 +548,13 @@ class Checker:
             f.observed = self._describe(f.step)
             # the promise "next step normal" after every transient fault
             nxt = f.step + 1
-            if f.ok and f.expect not in ("latch_envelope", "latch_rejected") and nxt < self.n and nxt not in l.expect:
+            if f.ok and not f.expect.startswith("latch_") and nxt < self.n and nxt not in l.expect:
                 if not self._one_normal(nxt):
                     f.ok = False
                     f.observed += f"; next step: {self._describe(nxt)} (not recovered)"
         # the latched and reset steps are checked as part of their fault
         for k, f in l.expect.items():
-            if f.expect in ("latched", "reset") and k < self.n:
+            if (f.expect.startswith("latched") or f.expect == "reset") and k < self.n:
                 owner = next((g for g in l.faults if g.cls == f.cls and g.step < k and k - g.step <= LATCH_STEPS), None)
                 if owner is not None and owner.ok and not self.check(f):
                     owner.ok = False

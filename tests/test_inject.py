@@ -15,7 +15,7 @@ from host.config import load_config
 from host.errors import UserError
 
 ACCEPTANCE = "drop=0.01,corrupt=0.001,silence=5.0s+0.1"
-ALL = ("drop=0.005,duplicate=0.005,reorder=0.005,corrupt=0.003,delay=0.002+0.003,delay=@1200+0.06,"
+ALL = ("drop=0.01,duplicate=0.005,reorder=0.005,corrupt=0.003,delay=0.002+0.003,delay=@1200+0.06,"
        "silence=1.5s+0.1,envelope=@800,nonfinite=2.2s,kill=@2600")
 
 
@@ -62,7 +62,7 @@ def test_every_class_against_the_firmware(tmp_path, law_dir):
     assert set(cls) == set(CLASSES)
     for name, c in cls.items():
         assert c["injected"] >= 1 and c["verified"] == c["injected"], (name, c)
-    kinds = {f["expected"] for f in rep["injection"]["faults"]}
+    kinds = {f["expected"].removesuffix("_fall") for f in rep["injection"]["faults"]}   # theta latches FALL
     # both branches of drop/reorder/duplicate and the timeout branch of delay were exercised
     assert {"incomplete", "no_reply", "rejected", "timeout", "latch_envelope", "latch_rejected", "restart",
             "normal"} <= kinds
