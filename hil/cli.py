@@ -41,6 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import threading
 
+    from host.errors import one_line_warnings
+
+    one_line_warnings("hil")
     parser = build_parser()
     args = parser.parse_args(argv)
     if threading.current_thread() is threading.main_thread():

@@ -231,6 +231,9 @@ class Runner:
         finally:
             gc.unfreeze()
         wall = time.perf_counter() - t_start
+        if tr.aborted.startswith("link lost") and not tr.got[:tr.steps].any():
+            # never a reply: a wrong link or no device there (bad input), not a device that died
+            raise LinkError(f"no device answered on {self.link.spec}: {tr.aborted}")
         self._analyse(tr)
         return self.report(wall)
 
@@ -242,11 +245,21 @@ class Runner:
             rt = engine.Realtime(mod.lib, self.opt.rt_priority, self.opt.rt_cpu)
         with rt as got:
             self.rt_granted = list(getattr(got, "granted", []))
-            engine.run_engine(mod, tr, self.link, ep, self.scenario, self.law.qformats,
+            r = engine.run_engine(mod, tr, self.link, ep, self.scenario, self.law.qformats,
                               realtime=self.opt.realtime, reply_timeout=self.opt.reply_timeout,
                               deadline=self.deadline, abort_after_silent=ABORT_AFTER_SILENT,
                               log_frames=getattr(self.link, "_logger", None) is not None)
+            run_state = list(r.state)
         tr.engine = "compiled"
+        if tr.aborted.startswith("plant"):       # say it as host.sim.domain_check does
+            from host.sim import domain_check
+
+            k = tr.steps
+            state = [float(v) for v in run_state]
+            phi = self.scenario.terrain.phi(state[0]) if math.isfinite(state[0]) else 0.0
+            why = domain_check(state, phi, k * self.dt)
+            if why:
+                tr.aborted = f"plant {why}"
         if tr.frames:
             for t, can_id, data, rx in tr.frames:
                 self.link._log(can_id, data, t + tr.t0 + (time.time() - time.monotonic()), rx=rx)
@@ -319,6 +332,9 @@ class Runner:
             loop.advance(tau)
             tr.applied[k] = loop._rows[-1][11]
             tr.steps = k + 1
+            if loop.ended is not None:           # host.sim.domain_check: the model ends there
+                tr.aborted = f"plant {loop.ended}"
+                break
             if silent >= ABORT_AFTER_SILENT:
                 tr.aborted = f"device silent for {silent} steps, stopped at step {k}"
                 break
