@@ -3,6 +3,7 @@
 --dut reference  no device: the Python controller answers (a baseline)
 --dut board      the user's device on --link (nothing is started)
 --dut host|qemu  started by hil/dut_host.py / hil/dut_qemu.py, which yield the link to use
+--dut emu        the STM32 ELF of --board in the instruction-level emulator (hil/dut_emu.py)
 
 Exit status 0 = pass, 1 = a check failed (wrong/stale/late/missing reply, fault), 2 = bad input.
 """
@@ -19,7 +20,7 @@ from pathlib import Path
 from hil.cmd_sim import _writable, plot_dir
 from host.errors import UserError
 
-DUTS = ("host", "qemu", "board", "reference")
+DUTS = ("host", "qemu", "emu", "board", "reference")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -33,6 +34,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario name (e.g. paper-stabilize) or TOML path")
     p.add_argument("--dut", choices=DUTS, default="reference", help="device under test (default: reference)")
+    p.add_argument("--board", choices=("f405", "f103", "f100"), default="f405",
+                   help="STM32 image for --dut emu|qemu (default f405)")
     p.add_argument("--link", help="socketcan:vcan0 | virtual:NAME | serial:PATH[@BAUD] | serial:socket://HOST:PORT")
     p.add_argument("--fd", action="store_true",
                    help="CAN FD on a CAN link: one 48-byte STATE_FD frame per step (same as a ',fd' link suffix); "
@@ -87,8 +90,11 @@ def open_dut(args, codec, controller):
         if args.dut != "host":
             raise UserError(f"--fd: --dut {args.dut} talks serial; CAN FD needs --dut host or board with a CAN link")
         kw["fd"] = True
+    if args.dut in ("emu", "qemu"):
+        kw["board"] = args.board
     with launch(link=args.link, law_dir=args.law, config=controller.cfg, **kw) as spec:
         with parse_link(spec, log=args.log, fd=args.fd) as link:
+            link.dut_profile = getattr(spec, "profile", None)  # --dut emu: cycles, stack (report "device_profile")
             yield link
 
 
@@ -108,7 +114,7 @@ def _deadline(args, cfg) -> float | None:
         return float("inf")
     if args.realtime:
         return None
-    if args.dut == "qemu":
+    if args.dut in ("qemu", "emu"):   # emulated devices: their time is their own
         return float("inf")
     return cfg.limits.timeout_ms / 1e3
 
@@ -146,7 +152,7 @@ def run_command(args) -> int:
     if args.plot:
         plot_dir(args.plot)
     scenario = load_scenario(args.scenario)
-    if args.law is None and args.dut in ("host", "qemu"):
+    if args.law is None and args.dut in ("host", "qemu", "emu"):
         import shutil
 
         args.law = str(_generate_law(args.dut, scenario.config))
@@ -188,9 +194,16 @@ def _run(args, scenario) -> int:
     with open_dut(args, codec, controller) as link:
         runner = Runner(scenario, link, law, opts, label=f"{args.dut} {scenario.name}")
         rep = runner.run()
+        if callable(getattr(link, "dut_profile", None)):
+            rep["device_profile"] = link.dut_profile()
     rep["dut"] = args.dut
     for line in summary_lines(rep):
         print(line)
+    if "device_profile" in rep:
+        from hil.dut_emu import profile_lines
+
+        for line in profile_lines(rep["device_profile"]):
+            print(line)
     if args.json:
         try:
             Path(args.json).write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")

@@ -1,0 +1,594 @@
+"""The emulated MCU: an ELF in unicorn (Cortex-M3/M4), the memory map, the peripheral models,
+exception entry/return and the emulator's own time.
+
+``Machine(elf, board)`` loads the very ELF that ``codegen build --target stm32`` writes,
+maps flash/RAM of the part, routes every access to 0x40000000-0x4007FFFF and to the System
+Control Space to the register models (anything without a model is an EmuError naming the
+address and the peripheral), paints the stack, and resets the core from the vector table.
+``run(until_cycle)`` executes: the core clock drives time (cycles from hil/emu/cycles.py,
+counted per basic block); WFI skips to the next peripheral event; interrupts are taken at
+basic-block boundaries with the ARMv7-M exception model (ARMv7-M ARM B1.5.6 entry: the
+8-word frame, 26 with FP context, 8-byte alignment via xPSR bit 9, EXC_RETURN in LR;
+B1.5.8 return; tail-chaining; priorities and PRIMASK/BASEPRI masking).
+
+unicorn's QEMU core runs the instructions in thread mode; this module keeps the handler
+state (active exceptions, IPSR) itself. A branch to EXC_RETURN (0xFFFFFFxx) stops unicorn
+with UC_ERR_EXCEPTION, which is where the return is performed.
+"""
+from __future__ import annotations
+
+from elftools.elf.elffile import ELFFile
+from unicorn import (UC_ARCH_ARM, UC_ERR_EXCEPTION, UC_ERR_FETCH_UNMAPPED, UC_ERR_INSN_INVALID,
+                     UC_ERR_READ_UNMAPPED, UC_ERR_WRITE_UNMAPPED, UC_HOOK_CODE, UC_MODE_THUMB, Uc,
+                     UcError)
+from unicorn import arm_const as A
+
+from . import gpio, rcc
+from .boards import BOARDS, CAN1_BASE, IWDG_BASE, BoardSpec
+from .bxcan import BxCan
+from .cycles import CycleModel
+from .fast import BlockHook, Regs
+from unicorn.unicorn_py3.unicorn import uclib as _uclib
+from .iwdg import Iwdg
+from .periph import EmuError
+from .scs import BUSFAULT, HARDFAULT, SCS, USAGEFAULT
+from .usart import Usart
+
+FLASH_BASE, RAM_BASE = 0x08000000, 0x20000000
+PERIPH_BASE, PERIPH_SIZE = 0x40000000, 0x00080000
+PPB_BASE, PPB_SIZE = 0xE0000000, 0x00100000
+STACK_PAINT = 0xC5AC5AC5
+R = A
+FRAME_REGS = (R.UC_ARM_REG_R0, R.UC_ARM_REG_R1, R.UC_ARM_REG_R2, R.UC_ARM_REG_R3, R.UC_ARM_REG_R12,
+              R.UC_ARM_REG_LR, R.UC_ARM_REG_PC, R.UC_ARM_REG_XPSR)
+S_REGS = tuple(getattr(R, f"UC_ARM_REG_S{i}") for i in range(16))
+CORE_REGS = [getattr(R, f"UC_ARM_REG_R{i}") for i in range(13)] + [R.UC_ARM_REG_SP, R.UC_ARM_REG_LR, R.UC_ARM_REG_PC]
+RESET_CAUSE_FLAG = {"IWDG": 1 << 29, "SYSRESETREQ": 1 << 28}
+
+
+class Machine:
+    """One emulated STM32 (``board``: f405 | f103 | f100) running ``elf``."""
+
+    def __init__(self, elf, board: str, *, hse_present: bool = True, strict: bool = True):
+        if board not in BOARDS:
+            raise EmuError(f"no emulator model of board {board!r}; choose {', '.join(BOARDS)}")
+        self.spec: BoardSpec = BOARDS[board]
+        self.strict = strict
+        self.violations: list[str] = []
+        self.faults: list[str] = []
+        self.resets: list[tuple[int, str]] = []
+        self.model = CycleModel.for_board(board)
+        self.hz = self.spec.hsi_hz
+        self.emulating = False
+        self._reset_pending: str | None = None
+        self._yield = False
+        self._fault_pending: int | None = None
+        self.sleeping = False
+        self.ipsr = 0
+        self.isr_cycles = 0
+        self.sleep_cycles = 0
+        self.n_exceptions = 0
+        self._isr_start = 0
+        self._load(elf)
+        self.uc = uc = Uc(UC_ARCH_ARM, UC_MODE_THUMB)
+        uc.ctl_set_cpu_model(A.UC_CPU_ARM_CORTEX_M4 if self.spec.core == "m4" else A.UC_CPU_ARM_CORTEX_M3)
+        uc.mem_map(FLASH_BASE, _round(self.spec.flash_size))
+        uc.mem_map(RAM_BASE, _round(self.spec.ram_size))
+        for addr, data in self.segments:
+            uc.mem_write(addr, data)
+        self._flash_image = bytes(uc.mem_read(FLASH_BASE, self.flash_used))
+        self._hook = BlockHook(uc, FLASH_BASE, _round(self.spec.flash_size), self.model.taken_branch_penalty,
+                               self._block_miss)
+        self._st = self._hook.state
+        self.regs = Regs(uc)
+        self._build_peripherals(hse_present)
+        uc.mmio_map(PERIPH_BASE, PERIPH_SIZE, self._mmio_read, PERIPH_BASE, self._mmio_write, PERIPH_BASE)
+        uc.mmio_map(PPB_BASE, PPB_SIZE, self._mmio_read, PPB_BASE, self._mmio_write, PPB_BASE)
+        self._probes: dict[int, list] = {}
+        self._div_hooks()
+        self.paint_stack()
+        self._core_reset()
+
+    # -- loading ------------------------------------------------------------------------
+    def _load(self, elf) -> None:
+        try:
+            fh = open(elf, "rb")
+        except OSError as exc:
+            raise EmuError(f"firmware image {elf}: {exc.strerror}") from None
+        with fh:
+            ef = ELFFile(fh)
+            if ef["e_machine"] != "EM_ARM":
+                raise EmuError(f"{elf}: not an ARM ELF ({ef['e_machine']})")
+            self.segments = []
+            end = FLASH_BASE
+            for seg in ef.iter_segments():
+                if seg["p_type"] != "PT_LOAD" or not seg["p_filesz"]:
+                    continue
+                data = seg.data()
+                lma, vma = seg["p_paddr"], seg["p_vaddr"]
+                if not (FLASH_BASE <= lma and lma + len(data) <= FLASH_BASE + self.spec.flash_size):
+                    raise EmuError(f"{elf}: segment at 0x{lma:08x} is outside the {self.spec.name}'s flash")
+                self.segments.append((lma, data))
+                end = max(end, lma + len(data))
+                # .data is copied by Reset_Handler from its load address: only the LMA is written
+                del vma
+            self.flash_used = (end - FLASH_BASE + 3) & ~3
+            self.symbols = {}
+            symtab = ef.get_section_by_name(".symtab")
+            if symtab is None:
+                raise EmuError(f"{elf}: no symbol table (the emulator needs _sstack/_estack and the handlers)")
+            for s in symtab.iter_symbols():
+                if s.name:
+                    self.symbols[s.name] = s["st_value"]
+        for need in ("_estack", "_sstack", "Reset_Handler"):
+            if need not in self.symbols:
+                raise EmuError(f"{elf}: symbol {need} missing: not a uprise firmware image")
+
+    def _build_peripherals(self, hse_present: bool) -> None:
+        s = self.spec
+        self.scs = SCS(self)
+        self.blocks: dict[int, tuple] = {}      # 1 KiB page -> (peripheral, base, clock gate)
+        if s.family == "f4":
+            self.rcc = rcc.RccF4(self, 0x40023800, hse_present)
+            self.flash = rcc.Flash(self, 0x40023C00)
+            self.gpio = {"A": gpio.GpioF4(self, 0x40020000, "A"), "B": gpio.GpioF4(self, 0x40020400, "B")}
+            self.afio = None
+            en_gpio = {"A": (0x30, 0), "B": (0x30, 1)}
+            en_usart, en_can, en_pwr = (0x44, 4), (0x40, 25), (0x40, 28)
+        else:
+            self.rcc = rcc.RccF1(self, 0x40021000, hse_present)
+            self.flash = rcc.Flash(self, 0x40022000)
+            self.gpio = {"A": gpio.GpioF1(self, 0x40010800, "A"), "B": gpio.GpioF1(self, 0x40010C00, "B")}
+            self.afio = gpio.Afio(self, 0x40010000)
+            en_gpio = {"A": (0x18, 2), "B": (0x18, 3)}
+            en_usart, en_can, en_pwr = (0x18, 14), (0x1C, 25), (0x1C, 28)
+            self._add(self.afio, (0x18, 0))
+        self.pwr = rcc.Pwr(self, 0x40007000)
+        self.usart = Usart(self, s.usart1_base, s.usart1_irq, pclk=self.rcc.pclk2_hz, pins_ok=self._usart_pins)
+        self.iwdg = Iwdg(self, IWDG_BASE)
+        self.can = BxCan(self, CAN1_BASE, s.can_filter_banks, self.rcc.pclk1_hz, pins_ok=self._can_pins) \
+            if s.has_can else None
+        self._add(self.rcc, None)
+        self._add(self.flash, None)
+        self._add(self.pwr, en_pwr)
+        for port, p in self.gpio.items():
+            self._add(p, en_gpio[port])
+        self._add(self.usart, en_usart)
+        self._add(self.iwdg, None)
+        if self.can is not None:
+            self._add(self.can, en_can)
+        self.timed = [p for p in (self.scs, self.rcc, self.usart, self.iwdg, self.can) if p is not None]
+
+    def _add(self, p, gate) -> None:
+        for page in range(p.base, p.base + p.size, 0x400):
+            self.blocks[page] = (p, p.base, gate)
+
+    # -- pins ---------------------------------------------------------------------------
+    def _usart_pins(self) -> str | None:
+        if self.spec.family == "f4":
+            g = self.gpio["A"]
+            bad = [f"PA{p}" for p in (9, 10) if g.pin_af(p) != 7]
+            return f"{', '.join(bad)} not in alternate function 7 (USART1): the line never reaches the pins " \
+                   f"(RM0090 s.8.3.2)" if bad else None
+        if self.afio.values[0x04] & 4:
+            return "AFIO_MAPR.USART1_REMAP=1 moves USART1 to PB6/PB7, not modelled"
+        g = self.gpio["A"]
+        if not g.pin_af_output(9):
+            return f"PA9 (USART1_TX) is not an alternate-function output (CRH nibble 0x{g.nibble(9):x}, RM0008 s.9.1.4)"
+        if not g.pin_input(10):
+            return f"PA10 (USART1_RX) is not an input (CRH nibble 0x{g.nibble(10):x})"
+        return None
+
+    def _can_pins(self) -> str | None:
+        if self.spec.family == "f4":
+            g = self.gpio["B"]
+            bad = [f"PB{p}" for p in (8, 9) if g.pin_af(p) != 9]
+            return f"{', '.join(bad)} not in alternate function 9 (CAN1): the controller is not on the bus" \
+                if bad else None
+        remap = self.afio.can_remap()
+        if remap != 2:
+            return f"AFIO_MAPR.CAN_REMAP={remap:02b}: the model wires the board's transceiver to PB8/PB9 (remap 10)"
+        g = self.gpio["B"]
+        if not g.pin_af_output(9):
+            return f"PB9 (CAN_TX) is not an alternate-function output (CRH nibble 0x{g.nibble(9):x})"
+        if not g.pin_input(8):
+            return f"PB8 (CAN_RX) is not an input (CRH nibble 0x{g.nibble(8):x})"
+        return None
+
+    # -- memory-mapped I/O --------------------------------------------------------------
+    def _route(self, addr: int):
+        if PPB_BASE <= addr < PPB_BASE + PPB_SIZE:
+            if 0xE000E000 <= addr < 0xE000F000:
+                return self.scs, 0xE000E000, None
+            raise EmuError(f"access to 0x{addr:08x}: {_ppb_name(addr)} is not modelled (pc 0x{self.pc_hint():08x})")
+        hit = self.blocks.get(addr & ~0x3FF)
+        if hit is None:
+            raise EmuError(f"access to 0x{addr:08x}: no peripheral model at this address on the {self.spec.name} "
+                           f"(pc 0x{self.pc_hint():08x})")
+        return hit
+
+    def _gate(self, p, gate, addr) -> None:
+        if gate is not None and not self.rcc.clock_enabled(*gate):
+            self.violation(f"{p.name} accessed at 0x{addr:08x} while its clock is off "
+                           f"(RCC +0x{gate[0]:02x} bit {gate[1]}): silicon ignores the access")
+
+    def _mmio_read(self, uc, offset, size, base):
+        addr = base + offset
+        p, pbase, gate = self._route(addr)
+        self._gate(p, gate, addr)
+        return p.read(addr - pbase, size)
+
+    def _mmio_write(self, uc, offset, size, value, base):
+        addr = base + offset
+        p, pbase, gate = self._route(addr)
+        self._gate(p, gate, addr)
+        p.write(addr - pbase, size, value)
+
+    # -- services for the models ---------------------------------------------------------
+    def cycles(self, seconds: float) -> int:
+        return max(1, int(round(seconds * self.hz)))
+
+    def set_clock(self, hz: int) -> None:
+        self.hz = hz
+
+    def pc_hint(self) -> int:
+        try:
+            return self.uc.reg_read(A.UC_ARM_REG_PC)
+        except Exception:  # noqa: BLE001 -- only for messages
+            return 0
+
+    def violation(self, msg: str) -> None:
+        self.violations.append(msg)
+        if self.strict:
+            raise EmuError(f"driver error: {msg} (pc 0x{self.pc_hint():08x})")
+
+    def irq_changed(self) -> None:
+        self.stop_at = 0          # re-evaluate at the next block boundary
+
+    def timer_changed(self, p) -> None:
+        if p.next_at is not None and p.next_at < self.stop_at:
+            self.stop_at = p.next_at
+
+    def request_yield(self) -> None:
+        """Make run() return at the next opportunity (the host side has something to do)."""
+        self._yield = True
+        self.stop_at = 0
+
+    def request_reset(self, cause: str) -> None:
+        self._reset_pending = cause
+        self.stop_at = 0
+
+    def next_event(self) -> int | None:
+        t = None
+        for p in self.timed:
+            n = p.next_at
+            if n is not None and (t is None or n < t):
+                t = n
+        return t
+
+    # -- stack ---------------------------------------------------------------------------
+    def paint_stack(self) -> None:
+        lo, hi = self.symbols["_sstack"], self.symbols["_estack"]
+        self.uc.mem_write(lo, STACK_PAINT.to_bytes(4, "little") * ((hi - lo) // 4))
+
+    def stack_high_water(self) -> int:
+        """Bytes of the reserved stack ever written (painted-stack scan from the bottom)."""
+        lo, hi = self.symbols["_sstack"], self.symbols["_estack"]
+        data = bytes(self.uc.mem_read(lo, hi - lo))
+        pat = STACK_PAINT.to_bytes(4, "little")
+        i = 0
+        while i < len(data) and data[i:i + 4] == pat:
+            i += 4
+        return len(data) - i
+
+    @property
+    def stack_reserved(self) -> int:
+        return self.symbols["_estack"] - self.symbols["_sstack"]
+
+    # -- reset ---------------------------------------------------------------------------
+    def _vector(self, n: int) -> int:
+        off = 4 * n
+        return int.from_bytes(self._flash_image[off:off + 4], "little")
+
+    def _core_reset(self) -> None:
+        uc = self.uc
+        for r in CORE_REGS:
+            uc.reg_write(r, 0)
+        uc.reg_write(A.UC_ARM_REG_PRIMASK, 0)
+        uc.reg_write(A.UC_ARM_REG_BASEPRI, 0)
+        uc.reg_write(A.UC_ARM_REG_CONTROL, 0)
+        uc.reg_write(A.UC_ARM_REG_XPSR, 0x01000000)
+        uc.reg_write(A.UC_ARM_REG_SP, self._vector(0))
+        uc.reg_write(A.UC_ARM_REG_LR, 0xFFFFFFFF)
+        self.pc = self._vector(1) & ~1
+        self.ipsr = 0
+        self.sleeping = False
+        self.irq_wait = False
+        self._st.prev_end = 0
+
+    def system_reset(self, cause: str) -> None:
+        """RM0090 s.7.1.2 / RM0008 s.7.1.2: a system reset resets every register but the RCC
+        reset flags (which say why) and leaves SRAM as it was (.noinit survives)."""
+        self.resets.append((self.cyc, cause))
+        if self.emulating:
+            raise EmuError("reset requested during emulation")
+        self.rcc.system_reset(RESET_CAUSE_FLAG.get(cause, 0))
+        for p in (self.scs, self.flash, self.pwr, self.usart, self.iwdg, self.can, self.afio, *self.gpio.values()):
+            if p is not None:
+                p.reset()
+        self.hz = self.spec.hsi_hz
+        self._core_reset()
+
+    # -- profiling probes ----------------------------------------------------------------
+    def probe(self, addr: int, fn) -> None:
+        """Call ``fn(machine)`` whenever the instruction at ``addr`` is about to execute."""
+        addr &= ~1
+        if addr not in self._probes:
+            self._probes[addr] = []
+            self.uc.hook_add(UC_HOOK_CODE, self._on_probe, None, addr, addr)
+        self._probes[addr].append(fn)
+
+    def _on_probe(self, uc, addr, size, _ud):
+        for fn in self._probes.get(addr, ()):
+            fn(self)
+
+    def block_start_cycle(self) -> int:
+        """Cycle count at the start of the basic block now executing (for probes)."""
+        return self._st.cyc - self._st.last_block
+
+    # -- the core loop -------------------------------------------------------------------
+    def _block_miss(self, addr: int, size: int) -> int:
+        return self.model.block_cost(bytes(self.uc.mem_read(addr, size)), addr).cycles
+
+    # the C hook's state, seen as attributes
+    @property
+    def cyc(self) -> int:
+        return self._st.cyc
+
+    @cyc.setter
+    def cyc(self, v: int) -> None:
+        self._st.cyc = v
+
+    @property
+    def stop_at(self) -> int:
+        return self._st.stop_at
+
+    @stop_at.setter
+    def stop_at(self, v: int) -> None:
+        self._st.stop_at = max(0, v)
+
+    @property
+    def irq_wait(self) -> bool:
+        return bool(self._st.irq_wait)
+
+    @irq_wait.setter
+    def irq_wait(self, v: bool) -> None:
+        self._st.irq_wait = int(bool(v))
+
+    @property
+    def blocks_executed(self) -> int:
+        return self._st.blocks
+
+    def run(self, until: int) -> None:
+        """Execute until the core clock reaches cycle ``until`` (or a little after: blocks
+        are atomic)."""
+        self._yield = False
+        while self.cyc < until and not self._yield:
+            if self._reset_pending:
+                cause, self._reset_pending = self._reset_pending, None
+                self.system_reset(cause)
+            now = self.cyc
+            for p in self.timed:
+                if p.next_at is not None and p.next_at <= now:
+                    p.on_time(now)
+            if self._reset_pending:
+                continue
+            self._dispatch()
+            nxt = self.next_event()
+            stop = until if nxt is None or nxt > until else nxt
+            if self.sleeping:
+                if self.cyc < stop:
+                    self.sleep_cycles += stop - self.cyc
+                    self.cyc = stop
+                continue
+            self._exec(stop)
+
+    def _exec(self, stop: int) -> None:
+        uc = self.uc
+        self.stop_at = stop
+        self._st.stopped = 0
+        self.emulating = True
+        try:
+            uc._hook_exception = None
+            status = _uclib.uc_emu_start(uc._uch, self.pc | 1, 0x1FFFFFFE, 0, 0)
+            if status != 0:
+                raise UcError(status)
+            if uc._hook_exception is not None:
+                raise uc._hook_exception
+            self.pc = self.regs.read(A.UC_ARM_REG_PC)
+            if not self._st.stopped and self._fault_pending is None:
+                hw = int.from_bytes(uc.mem_read(self.pc - 2, 2), "little")
+                if hw in (0xBF30, 0xBF20):          # WFI / WFE: sleep until an event
+                    self.sleeping = True
+                    if self.scs.scr & 4:
+                        raise EmuError(f"WFI with SCR.SLEEPDEEP set at 0x{self.pc - 2:08x}: Stop mode is not modelled")
+                else:
+                    raise EmuError(f"emulation stopped at 0x{self.pc:08x} for no modelled reason")
+        except UcError as exc:
+            self.pc = self.regs.read(A.UC_ARM_REG_PC)
+            self.emulating = False
+            if exc.errno in (UC_ERR_EXCEPTION, UC_ERR_FETCH_UNMAPPED) and self.pc >= 0xFFFFFF00:
+                self._exc_return(self.pc | 1)
+                return
+            self._cpu_fault(exc)
+        finally:
+            self.emulating = False
+        if self._fault_pending is not None:
+            exc_no, self._fault_pending = self._fault_pending, None
+            self._take(exc_no)
+
+    def _cpu_fault(self, exc: UcError) -> None:
+        kind = {UC_ERR_READ_UNMAPPED: "bus fault (read of unmapped memory)",
+                UC_ERR_WRITE_UNMAPPED: "bus fault (write to unmapped memory)",
+                UC_ERR_FETCH_UNMAPPED: "bus fault (instruction fetch from unmapped memory)",
+                UC_ERR_INSN_INVALID: "usage fault (undefined instruction)",
+                UC_ERR_EXCEPTION: "usage fault (undefined instruction or invalid state)"}.get(exc.errno)
+        if kind is None:
+            raise EmuError(f"CPU error at 0x{self.pc:08x}: {exc}") from None
+        self.faults.append(f"{kind} at 0x{self.pc:08x}, cycle {self.cyc}")
+        bus = exc.errno in (UC_ERR_READ_UNMAPPED, UC_ERR_WRITE_UNMAPPED, UC_ERR_FETCH_UNMAPPED)
+        self._take(self._fault_exception(BUSFAULT if bus else USAGEFAULT))
+
+    def _fault_exception(self, exc: int) -> int:
+        """Configurable faults escalate to HardFault when disabled in SHCSR or masked (B1.5.4)."""
+        en = {BUSFAULT: 1 << 17, USAGEFAULT: 1 << 18}.get(exc, 0)
+        if not (self.scs.shcsr_en & en):
+            return HARDFAULT
+        if self.scs.group(self.scs.priority(exc)) >= self._exec_priority():
+            return HARDFAULT
+        return exc
+
+    def _exec_priority(self) -> int:
+        uc = self.uc
+        return self.scs.exec_priority(self.regs.read(A.UC_ARM_REG_PRIMASK), self.regs.read(A.UC_ARM_REG_BASEPRI))
+
+    def _dispatch(self) -> None:
+        """Take the highest pending exception if its priority beats the current one; wake
+        from WFI on any pending exception that PRIMASK alone holds back (B1.5.19)."""
+        exc = self.scs.highest_pending()
+        self.irq_wait = False
+        if exc is None:
+            return
+        uc = self.uc
+        primask, basepri = self.regs.read(A.UC_ARM_REG_PRIMASK), self.regs.read(A.UC_ARM_REG_BASEPRI)
+        prio = self.scs.group(self.scs.priority(exc))
+        if prio < self.scs.exec_priority(primask, basepri):
+            self.sleeping = False
+            self._take(exc)
+        else:
+            if prio < self.scs.exec_priority(0, basepri):
+                self.sleeping = False                 # WFI wakes, the handler waits for CPSIE
+            # held back by PRIMASK/BASEPRI: the block hook watches them; held back by an active
+            # handler of higher priority: its exception return re-checks
+            self.irq_wait = prio < self.scs.exec_priority(0, 0)
+
+    def _take(self, exc: int, tail_from: int | None = None) -> None:
+        uc = self.uc
+        vec = self._vector(exc)
+        if vec == 0 or exc >= 16 + self.spec.num_irqs:
+            raise EmuError(f"exception {exc} taken but the vector table has no handler for it")
+        if tail_from is not None:             # tail-chaining: the frame stays on the stack
+            self.regs.write(A.UC_ARM_REG_LR, tail_from)
+            self.cyc += self.model.tail_chain
+        else:
+            if not self.scs.active:
+                self._isr_start = self.cyc
+            ctrl = self.regs.read(A.UC_ARM_REG_CONTROL)
+            if ctrl & 2:
+                raise EmuError("exception entry with CONTROL.SPSEL=1 (process stack): not modelled")
+            fp = self.spec.fp and bool(ctrl & 4)
+            vals = [self.regs.read(r) for r in FRAME_REGS]
+            vals[6] = self.pc
+            sp = self.regs.read(A.UC_ARM_REG_SP)
+            size = 0x68 if fp else 0x20
+            align = (sp >> 2) & 1 if self.scs.ccr & 0x200 else 0
+            frame = (sp - size) & ~(align << 2)
+            xpsr = (vals[7] & ~(0x1FF | 0x200)) | (align << 9) | self.ipsr
+            vals[7] = xpsr
+            words = b"".join(v.to_bytes(4, "little") for v in vals)
+            if fp:
+                words += b"".join(self.regs.read(r).to_bytes(4, "little") for r in S_REGS)
+                words += self.regs.read(A.UC_ARM_REG_FPSCR).to_bytes(4, "little") + bytes(4)
+                self.regs.write(A.UC_ARM_REG_CONTROL, ctrl & ~4)
+            try:
+                uc.mem_write(frame, words)
+            except UcError:
+                raise EmuError(f"stack overflow: exception frame at 0x{frame:08x} is outside RAM") from None
+            if frame < self.symbols["_sstack"]:
+                self.faults.append(f"stack below its reserved region (0x{frame:08x}) at cycle {self.cyc}")
+            self.regs.write(A.UC_ARM_REG_SP, frame)
+            thread = not self.scs.active
+            self.regs.write(A.UC_ARM_REG_LR, 0xFFFFFFE0 | (0 if fp else 0x10) | (0x9 if thread else 0x1))
+            self.regs.write(A.UC_ARM_REG_XPSR, (vals[7] & 0xF8000000) | 0x01000000)
+            self.cyc += self.model.exc_entry
+        self.scs.on_entry(exc)
+        self.ipsr = exc
+        self.n_exceptions += 1
+        self.pc = vec & ~1
+        self._st.prev_end = self.pc
+
+    def _exc_return(self, exc_return: int) -> None:
+        uc = self.uc
+        if exc_return & 0x0FFFFFE0 != 0x0FFFFFE0 or (exc_return & 0xF) not in (0x1, 0x9):
+            raise EmuError(f"branch to 0x{exc_return:08x}: not a supported EXC_RETURN (MSP only)")
+        if not self.scs.active:
+            raise EmuError(f"EXC_RETURN 0x{exc_return:08x} in thread mode (no active exception)")
+        self.scs.on_return()
+        to_thread = bool(exc_return & 0x8)
+        if to_thread == bool(self.scs.active):
+            raise EmuError(f"EXC_RETURN 0x{exc_return:08x} does not match the active exceptions {self.scs.active}")
+        nxt = self.scs.highest_pending()
+        if nxt is not None and self.scs.group(self.scs.priority(nxt)) < self._exec_priority():
+            self._take(nxt, tail_from=exc_return)
+            return
+        fp = not exc_return & 0x10
+        sp = self.regs.read(A.UC_ARM_REG_SP)
+        size = 0x68 if fp else 0x20
+        raw = bytes(uc.mem_read(sp, size))
+        vals = [int.from_bytes(raw[4 * i:4 * i + 4], "little") for i in range(size // 4)]
+        for r, v in zip(FRAME_REGS[:6], vals[:6]):
+            self.regs.write(r, v)
+        xpsr = vals[7]
+        if fp:
+            for r, v in zip(S_REGS, vals[8:24]):
+                self.regs.write(r, v)
+            self.regs.write(A.UC_ARM_REG_FPSCR, vals[24])
+            self.regs.write(A.UC_ARM_REG_CONTROL, self.regs.read(A.UC_ARM_REG_CONTROL) | 4)
+        self.regs.write(A.UC_ARM_REG_SP, sp + size + (4 if xpsr & 0x200 else 0))
+        self.regs.write(A.UC_ARM_REG_XPSR, xpsr & ~0x3FF)
+        self.ipsr = xpsr & 0x1FF
+        self.pc = vals[6] & ~1
+        self._st.prev_end = self.pc
+        self.cyc += self.model.exc_exit
+        if not self.scs.active:
+            self.isr_cycles += self.cyc - self._isr_start
+
+    # -- integer division by zero (CCR.DIV_0_TRP, B3.2.8) -------------------------------
+    def _div_hooks(self) -> None:
+        """unicorn returns 0 for x/0; with CCR.DIV_0_TRP the core raises UsageFault (DIVBYZERO)."""
+        code = self._flash_image
+        i = 0
+        regs = [getattr(A, f"UC_ARM_REG_R{k}") for k in range(13)] + [A.UC_ARM_REG_SP, A.UC_ARM_REG_LR, A.UC_ARM_REG_PC]
+        while i + 3 < len(code):
+            hw = code[i] | code[i + 1] << 8
+            if (hw >> 11) in (0b11101, 0b11110, 0b11111):
+                hw2 = code[i + 2] | code[i + 3] << 8
+                if (hw & 0xFFD0) == 0xFB90 and (hw2 & 0xF0F0) == 0xF0F0:
+                    rm = regs[hw2 & 0xF]
+                    self._div_probe(FLASH_BASE + i, rm)
+                i += 4
+            else:
+                i += 2
+
+    def _div_probe(self, addr: int, rm: int) -> None:
+        def check(m):
+            if m.scs.ccr & 0x10 and m.regs.read(rm) == 0:
+                m.scs.cfsr |= 1 << 25
+                m.faults.append(f"integer division by zero at 0x{addr:08x}, cycle {m.cyc}")
+                m.pc = addr
+                m._fault_pending = m._fault_exception(USAGEFAULT)
+                m.uc.emu_stop()
+        self.probe(addr, check)
+
+
+def _round(n: int) -> int:
+    return (n + 0xFFF) & ~0xFFF
+
+
+def _ppb_name(addr: int) -> str:
+    for lo, hi, name in ((0xE0000000, 0xE0001000, "ITM"), (0xE0001000, 0xE0002000, "DWT"),
+                         (0xE0002000, 0xE0003000, "FPB"), (0xE0040000, 0xE0041000, "TPIU"),
+                         (0xE0042000, 0xE0043000, "DBGMCU")):
+        if lo <= addr < hi:
+            return name
+    return "this system region"

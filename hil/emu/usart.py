@@ -1,0 +1,192 @@
+"""USART (asynchronous mode, 8N1, oversampling 16): RM0090 s.30.6 (F4), RM0008 s.27.6 (F1).
+
+Registers and reset values (RM0090 s.30.6.1-30.6.7, RM0008 s.27.6.1-27.6.7): SR 0x00C0
+(TXE, TC), DR, BRR, CR1, CR2, CR3, GTPR all 0. Flag semantics modelled:
+- RXNE set when a received byte is moved into DR; cleared by reading DR.
+- ORE set when a byte completes while RXNE is still set (that byte is lost, DR keeps the old
+  one); cleared by a read of SR followed by a read of DR.
+- TXE set when DR's content moves to the shift register; cleared by a write to DR. Writing
+  DR while TXE = 0 overwrites the pending byte on silicon: a driver error here.
+- TC set when a frame completes with TXE = 1; cleared by reading SR then writing DR.
+- The interrupt line is (RXNEIE and (RXNE or ORE)) or (TXEIE and TXE) or (TCIE and TC)
+  (RM0090 s.30.4 table 145).
+A frame is 1 start + 8 data + 1 stop bits; its duration comes from BRR and the real PCLK of
+the modelled clock tree, and the baud rate must match the link's (the host side is a UART
+too): a mismatch of more than 2 % is an error, as on a wire.
+"""
+from __future__ import annotations
+
+from collections import deque
+
+from .periph import EmuError, Peripheral
+
+SR_ORE, SR_RXNE, SR_TC, SR_TXE = 1 << 3, 1 << 5, 1 << 6, 1 << 7
+CR1_RE, CR1_TE, CR1_RXNEIE, CR1_TCIE, CR1_TXEIE, CR1_UE = 1 << 2, 1 << 3, 1 << 5, 1 << 6, 1 << 7, 1 << 13
+CR1_M, CR1_PCE, CR1_OVER8 = 1 << 12, 1 << 10, 1 << 15
+BITS_PER_FRAME = 10
+
+
+class Usart(Peripheral):
+    regs = {0x00: "SR", 0x04: "DR", 0x08: "BRR", 0x0C: "CR1", 0x10: "CR2", 0x14: "CR3", 0x18: "GTPR"}
+
+    def __init__(self, machine, base: int, irq: int, name: str = "USART1", nominal_baud: int = 921600,
+                 pclk=None, pins_ok=None):
+        self.name = name
+        self.irq = irq
+        self.nominal_baud = nominal_baud
+        self.pclk = pclk                 # callable -> Hz of this USART's APB clock
+        self.pins_ok = pins_ok           # callable -> None or a reason the TX/RX pins are not muxed
+        self.on_tx = None                # callable(byte, cycle) when a frame leaves the TX pin
+        self.rx_queue: deque[tuple[int, int]] = deque()   # (arrival cycle, byte) scheduled by the host side
+        self.stats = {"rx_bytes": 0, "rx_overruns": 0, "rx_dropped_disabled": 0, "tx_bytes": 0}
+        super().__init__(machine, base)
+
+    def reset(self) -> None:
+        self.sr = SR_TXE | SR_TC
+        self.dr_rx = 0
+        self.tdr: int | None = None
+        self.shift_until: int | None = None   # TX shift register busy until this cycle
+        self.shift_byte = 0
+        self.brr = 0
+        self.cr1 = self.cr2 = self.cr3 = self.gtpr = 0
+        self.sr_read = False              # first half of the SR-then-DR/DR-write clear sequences
+        self.checked_pins = False
+        self.next_at = None
+
+    # -- timing -------------------------------------------------------------------------
+    def frame_cycles(self) -> int:
+        if self.brr == 0:
+            raise EmuError(f"{self.name}: a frame is on the line but BRR = 0 (baud rate never set)")
+        pclk = self.pclk()
+        baud = pclk / self.brr
+        if abs(baud - self.nominal_baud) > 0.02 * self.nominal_baud:
+            raise EmuError(f"{self.name}: BRR {self.brr} at PCLK {pclk / 1e6:g} MHz gives {baud:.0f} baud, the "
+                           f"link runs {self.nominal_baud}: every byte would be garbled")
+        return self.m.cycles(BITS_PER_FRAME / baud)
+
+    def _check_config(self) -> None:
+        if self.cr1 & (CR1_M | CR1_PCE | CR1_OVER8) or self.cr2 & 0x3000 or self.cr3 & 0x3FF:
+            raise EmuError(f"{self.name}: only 8N1, 1 stop bit, oversampling 16, no flow control/DMA is modelled "
+                           f"(CR1 0x{self.cr1:04x} CR2 0x{self.cr2:04x} CR3 0x{self.cr3:04x})")
+        if not self.checked_pins and self.pins_ok is not None:
+            why = self.pins_ok()
+            if why:
+                raise EmuError(f"{self.name}: {why}")
+            self.checked_pins = True
+
+    def _schedule(self) -> None:
+        t = [x for x in (self.shift_until, self.rx_queue[0][0] if self.rx_queue else None) if x is not None]
+        self.next_at = min(t) if t else None
+        self.m.timer_changed(self)
+
+    def _update_irq(self) -> None:
+        c, s = self.cr1, self.sr
+        level = bool(((c & CR1_RXNEIE) and (s & (SR_RXNE | SR_ORE))) or ((c & CR1_TXEIE) and (s & SR_TXE))
+                     or ((c & CR1_TCIE) and (s & SR_TC)))
+        self.m.scs.set_line(self.irq, level)
+
+    # -- host side ----------------------------------------------------------------------
+    def schedule_rx(self, at: int, data: bytes) -> int:
+        """Queue bytes arriving back to back from cycle ``at``; returns the last arrival cycle."""
+        step = self.frame_cycles() if self.brr else self.m.cycles(BITS_PER_FRAME / self.nominal_baud)
+        t = at
+        for b in data:
+            t += step
+            self.rx_queue.append((t, b))
+        self._schedule()
+        return t
+
+    def on_time(self, now: int) -> None:
+        while self.rx_queue and self.rx_queue[0][0] <= now:
+            _, b = self.rx_queue.popleft()
+            if not (self.cr1 & CR1_UE and self.cr1 & CR1_RE):
+                self.stats["rx_dropped_disabled"] += 1
+                continue
+            self._check_config()
+            self.stats["rx_bytes"] += 1
+            if self.sr & SR_RXNE:
+                self.sr |= SR_ORE
+                self.stats["rx_overruns"] += 1
+            else:
+                self.dr_rx = b
+                self.sr |= SR_RXNE
+        if self.shift_until is not None and now >= self.shift_until:
+            self.stats["tx_bytes"] += 1
+            if self.on_tx is not None:
+                self.on_tx(self.shift_byte, self.shift_until)
+            if self.tdr is not None:
+                self._start_shift(self.shift_until, self.tdr)
+                self.tdr = None
+                self.sr |= SR_TXE
+            else:
+                self.shift_until = None
+                self.sr |= SR_TC
+        self._update_irq()
+        self._schedule()
+
+    def _start_shift(self, t: int, byte: int) -> None:
+        self.shift_byte = byte
+        self.shift_until = t + self.frame_cycles()
+
+    # -- registers ----------------------------------------------------------------------
+    def read(self, off: int, size: int) -> int:
+        self.check_width(off, size)
+        if off == 0x00:
+            self.sr_read = True
+            return self.sr
+        if off == 0x04:
+            v = self.dr_rx
+            self.sr &= ~SR_RXNE
+            if self.sr_read:
+                self.sr &= ~SR_ORE
+            self.sr_read = False
+            self._update_irq()
+            return v
+        if off == 0x08:
+            return self.brr
+        if off == 0x0C:
+            return self.cr1
+        if off == 0x10:
+            return self.cr2
+        if off == 0x14:
+            return self.cr3
+        if off == 0x18:
+            return self.gtpr
+        raise self.unmodelled(off, "read of")
+
+    def write(self, off: int, size: int, value: int) -> None:
+        self.check_width(off, size)
+        if off == 0x00:
+            # rc_w0 bits (RM0090 s.30.6.1): writing 0 clears TC and RXNE; the others are read-only
+            self.sr &= value | ~(SR_TC | SR_RXNE)
+        elif off == 0x04:
+            if not (self.cr1 & CR1_UE and self.cr1 & CR1_TE):
+                self.violation(off, "DR written with UE or TE off: the byte is never sent")
+                return
+            self._check_config()
+            if self.sr_read:
+                self.sr &= ~SR_TC
+            self.sr_read = False
+            if self.shift_until is None:
+                self._start_shift(self.m.cyc, value & 0xFF)
+                self.sr = (self.sr | SR_TXE) & ~SR_TC
+            elif self.tdr is None:
+                self.tdr = value & 0xFF
+                self.sr &= ~(SR_TXE | SR_TC)
+            else:
+                self.violation(off, "DR written while TXE = 0: the pending byte is overwritten (RM0090 s.30.6.1)")
+                self.tdr = value & 0xFF
+            self._schedule()
+        elif off == 0x08:
+            self.brr = value & 0xFFFF
+        elif off == 0x0C:
+            self.cr1 = value & 0xFFFF
+        elif off == 0x10:
+            self.cr2 = value & 0x7F7F
+        elif off == 0x14:
+            self.cr3 = value & 0xFFF
+        elif off == 0x18:
+            self.gtpr = value & 0xFFFF
+        else:
+            raise self.unmodelled(off, "write to")
+        self._update_irq()
