@@ -381,7 +381,7 @@ class Machine:
             for p in self.timed:
                 if p.next_at is not None and p.next_at <= now:
                     p.on_time(now)
-            if self._reset_pending:
+            if self._reset_pending or self._yield:
                 continue
             self._dispatch()
             nxt = self.next_event()
