@@ -319,6 +319,19 @@ class Machine:
         self.hz = self.spec.hsi_hz
         self._core_reset()
 
+    def patch_code(self, addr: int, data: bytes) -> bytes:
+        """Replace code in flash (a test's fault injection); returns the old bytes. The
+        translation cache and the cycle table are flushed for the range."""
+        addr &= ~1
+        old = bytes(self.uc.mem_read(addr, len(data)))
+        self.uc.mem_write(addr, data)
+        self.uc.ctl_remove_cache(addr, addr + len(data))
+        for a in range(max(FLASH_BASE, addr - 0x100), addr + len(data), 2):   # blocks that may cover it
+            slot = (a - FLASH_BASE) >> 1
+            if 0 <= slot < len(self._hook.cost):
+                self._hook.cost[slot] = 0
+        return old
+
     # -- profiling probes ----------------------------------------------------------------
     def probe(self, addr: int, fn) -> None:
         """Call ``fn(machine)`` whenever the instruction at ``addr`` is about to execute."""

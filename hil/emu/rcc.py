@@ -25,7 +25,8 @@ class _RccBase(Peripheral):
 
     def __init__(self, machine, base: int, hse_present: bool = True):
         self.hse_present = hse_present
-        self.csr_flags = 0x0C000000          # PORRSTF | PINRSTF after power-on (RM0090 s.7.3.21)
+        # after power-on: PORRSTF | PINRSTF (| BORRSTF on F4): RM0090 s.7.3.21 0x0E000000, RM0008 s.7.3.10 0x0C000000
+        self.csr_flags = 0x0E000000 if machine.spec.family == "f4" else 0x0C000000
         super().__init__(machine, base)
 
     def system_reset(self, cause_flag: int) -> None:
