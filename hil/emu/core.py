@@ -62,6 +62,7 @@ class Machine:
         self.emulating = False
         self._reset_pending: str | None = None
         self._yield = False
+        self._error: BaseException | None = None
         self._fault_pending: int | None = None
         self.sleeping = False
         self.ipsr = 0
@@ -214,15 +215,29 @@ class Machine:
 
     def _mmio_read(self, uc, offset, size, base):
         addr = base + offset
-        p, pbase, gate = self._route(addr)
-        self._gate(p, gate, addr)
-        return p.read(addr - pbase, size)
+        try:
+            p, pbase, gate = self._route(addr)
+            self._gate(p, gate, addr)
+            return p.read(addr - pbase, size)
+        except BaseException as exc:  # noqa: BLE001 -- re-raised after emu_start (a callback cannot raise)
+            self._abort(exc)
+            return 0
 
     def _mmio_write(self, uc, offset, size, value, base):
         addr = base + offset
-        p, pbase, gate = self._route(addr)
-        self._gate(p, gate, addr)
-        p.write(addr - pbase, size, value)
+        try:
+            p, pbase, gate = self._route(addr)
+            self._gate(p, gate, addr)
+            p.write(addr - pbase, size, value)
+        except BaseException as exc:  # noqa: BLE001
+            self._abort(exc)
+
+    def _abort(self, exc: BaseException) -> None:
+        if not self.emulating:
+            raise exc
+        if self._error is None:
+            self._error = exc
+        self.uc.emu_stop()
 
     # -- services for the models ---------------------------------------------------------
     def cycles(self, seconds: float) -> int:
@@ -416,6 +431,9 @@ class Machine:
             status = _uclib.uc_emu_start(uc._uch, self.pc | 1, 0x1FFFFFFE, 0, 0)
             if status != 0:
                 raise UcError(status)
+            if self._error is not None:
+                err, self._error = self._error, None
+                raise err
             if uc._hook_exception is not None:
                 raise uc._hook_exception
             self.pc = self.regs.read(A.UC_ARM_REG_PC)

@@ -61,6 +61,8 @@ class EmuSession:
         self.error: BaseException | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._calls: list = []
+        self._calls_lock = threading.Lock()
         # lockstep gate (emulated cycles)
         self.req_open = False
         self.req_start = 0
@@ -299,8 +301,36 @@ class EmuSession:
         if self.kind == "serial":
             self._flush_serial()
 
+    def call(self, fn, timeout: float = 10.0):
+        """Run ``fn(machine)`` in the emulator thread between two passes (unicorn is not
+        thread-safe: fault injection from a test goes through here); returns its result."""
+        if self._thread is None:
+            return fn(self.m)
+        done = threading.Event()
+        box = {}
+
+        def job():
+            try:
+                box["value"] = fn(self.m)
+            except BaseException as exc:  # noqa: BLE001 -- re-raised in the caller
+                box["error"] = exc
+            done.set()
+
+        with self._calls_lock:
+            self._calls.append(job)
+        if not done.wait(timeout):
+            raise EmuError("the emulator thread did not run the call")
+        if "error" in box:
+            raise box["error"]
+        return box.get("value")
+
     def step(self, wait: float = WAIT_POLL_S) -> None:
         """One pass: take host input, run to the horizon, hand the output over."""
+        if self._calls:
+            with self._calls_lock:
+                calls, self._calls = self._calls, []
+            for job in calls:
+                job()
         self._pump(0)
         h = self.horizon()
         if self.m.cyc < h:
