@@ -113,7 +113,7 @@ def profile_lines(p: dict) -> list[str]:
 
     lines = [f"  emulator ({p['board']}, {p['sysclk_hz'] / 1e6:g} MHz): cycles per step: ISR {c('isr')}, "
              f"law {c('law')}, busy {c('busy')}; stack high water {p['stack_high_water_bytes']} of "
-             f"{p['stack_reserved_bytes']} B"]
+             f"{p['stack_region_bytes']} B free for the stack (_sstack.._estack)"]
     if p.get("latency_us"):
         lines.append(f"  emulator: COMMIT -> TORQUE on the wire p50 {p['latency_us']['p50']} us, "
                      f"max {p['latency_us']['max']} us (emulated time)")

@@ -17,9 +17,11 @@ with UC_ERR_EXCEPTION, which is where the return is performed.
 """
 from __future__ import annotations
 
+import os
+
 from elftools.elf.elffile import ELFFile
 from unicorn import (UC_ARCH_ARM, UC_ERR_EXCEPTION, UC_ERR_FETCH_UNMAPPED, UC_ERR_INSN_INVALID,
-                     UC_ERR_READ_UNMAPPED, UC_ERR_WRITE_UNMAPPED, UC_HOOK_CODE, UC_MODE_THUMB, Uc,
+                     UC_ERR_READ_UNMAPPED, UC_ERR_WRITE_UNMAPPED, UC_HOOK_CODE, UC_HOOK_INTR, UC_MODE_THUMB, Uc,
                      UcError)
 from unicorn import arm_const as A
 
@@ -86,6 +88,8 @@ class Machine:
         uc.mmio_map(PERIPH_BASE, PERIPH_SIZE, self._mmio_read, PERIPH_BASE, self._mmio_write, PERIPH_BASE)
         uc.mmio_map(PPB_BASE, PPB_SIZE, self._mmio_read, PPB_BASE, self._mmio_write, PPB_BASE)
         self._probes: dict[int, list] = {}
+        if not os.environ.get("UPRISE_EMU_NO_INTR"):
+            uc.hook_add(UC_HOOK_INTR, self._on_intr)
         self._div_hooks()
         self.paint_stack()
         self._core_reset()
@@ -457,6 +461,24 @@ class Machine:
         if self._fault_pending is not None:
             exc_no, self._fault_pending = self._fault_pending, None
             self._take(exc_no)
+
+    def _on_intr(self, uc, intno, _ud):
+        """QEMU's CPU exception, caught without leaving emu_start: a branch to EXC_RETURN
+        (performed here, execution goes on in the interrupted code) or a fault."""
+        try:
+            pc = self.regs.read(A.UC_ARM_REG_PC)
+            if pc >= 0xFFFFFF00:
+                self._exc_return(pc | 1)
+            else:
+                self.pc = pc
+                self.faults.append(f"usage fault (undefined instruction or invalid state, QEMU exception "
+                                   f"{intno}) at 0x{pc:08x}, cycle {self.cyc}")
+                self._take(self._fault_exception(USAGEFAULT))
+            self.regs.write(A.UC_ARM_REG_PC, self.pc | 1)
+            if self._reset_pending or self.stop_at == 0:
+                uc.emu_stop()
+        except BaseException as exc:  # noqa: BLE001
+            self._abort(exc)
 
     def _cpu_fault(self, exc: UcError) -> None:
         kind = {UC_ERR_READ_UNMAPPED: "bus fault (read of unmapped memory)",

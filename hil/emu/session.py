@@ -80,6 +80,7 @@ class EmuSession:
         self._law_isr0 = 0
         self._law_last = 0
         self.law_calls = 0
+        self.cpu_s = 0.0              # CPU time of the emulator thread (its own cost, whatever the load)
         self.hz_at_reply: list[int] = []
         self._install_law_probe()
 
@@ -129,9 +130,10 @@ class EmuSession:
             "flash_ws_non_sequential": m.model.flash_ws, "taken_branch_penalty": m.model.taken_branch_penalty,
             "exception_entry": m.model.exc_entry, "exception_exit": m.model.exc_exit},
             "replies": len(self.steps), "stack_high_water_bytes": m.stack_high_water(),
-            "stack_reserved_bytes": m.stack_reserved, "resets": [c for _, c in m.resets],
+            "stack_region_bytes": m.stack_reserved, "resets": [c for _, c in m.resets],
             "faults": m.faults[:20], "violations": m.violations[:20], "exceptions_taken": m.n_exceptions,
-            "emulated_s": round(m.cyc / hz, 6)}
+            "emulated_s": round(m.cyc / hz, 6), "emulator_cpu_s": round(self.cpu_s, 3),
+            "emulator_cpu_us_per_step": round(self.cpu_s / len(self.steps) * 1e6, 1) if self.steps else None}
         names = ("isr", "law", "busy", "latency")
         for k, name in enumerate(names):
             vals = sorted(s[k] for s in self.steps)
@@ -361,9 +363,11 @@ class EmuSession:
         self._thread.start()
 
     def _loop(self) -> None:
+        t0 = time.thread_time()
         try:
             while not self._stop.is_set():
                 self.step()
+                self.cpu_s = time.thread_time() - t0
         except BaseException as exc:  # noqa: BLE001 -- reported by stop()/check()
             self.error = exc
             if self.kind == "serial":
