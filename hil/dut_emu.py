@@ -64,6 +64,9 @@ class EmuDut:
         return self.spec
 
     def profile(self) -> dict:
+        """The profile, taken in the emulator thread (unicorn is not thread-safe)."""
+        if self.session.alive():
+            return self.session.call(lambda _m: self.session.profile())
         return self.session.profile()
 
     def check(self) -> None:
@@ -85,6 +88,16 @@ class EmuDut:
         self.stop()
 
 
+def _control_hz(law: Path, config) -> float:
+    """The control rate the image was built for (its manifest), else the configuration's."""
+    import json
+
+    try:
+        return float(json.loads((Path(law) / "manifest.json").read_text())["control_hz"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return float(config.rate.control_hz) if config is not None else 1000.0
+
+
 @contextlib.contextmanager
 def launch(link: str | None = None, law_dir=None, config=None, board: str = "f405"):
     """Build the STM32 image for ``law_dir`` and run it in the emulator; yields an EmuSpec."""
@@ -95,7 +108,7 @@ def launch(link: str | None = None, law_dir=None, config=None, board: str = "f40
     try:
         law = _law_dir_or_generate(law_dir, config, tmp)
         rep = build_stm32(law, tmp / "build", board=board)
-        hz = config.rate.control_hz if config is not None else 1000.0
+        hz = _control_hz(law, config)
         with EmuDut(rep.elf, board, control_hz=hz) as dut:
             spec = EmuSpec(dut.start(link))
             spec.profile = dut.profile

@@ -18,6 +18,7 @@ with UC_ERR_EXCEPTION, which is where the return is performed.
 from __future__ import annotations
 
 import os
+import struct
 
 from elftools.elf.elffile import ELFFile
 from unicorn import (UC_ARCH_ARM, UC_ERR_EXCEPTION, UC_ERR_FETCH_UNMAPPED, UC_ERR_INSN_INVALID,
@@ -29,7 +30,7 @@ from . import gpio, rcc
 from .boards import BOARDS, CAN1_BASE, IWDG_BASE, BoardSpec
 from .bxcan import BxCan
 from .cycles import CycleModel
-from .fast import BlockHook, Regs
+from .fast import BlockHook, RegBatch, Regs
 from unicorn.unicorn_py3.unicorn import uclib as _uclib
 from .iwdg import Iwdg
 from .periph import EmuError
@@ -84,6 +85,10 @@ class Machine:
                                self._block_miss)
         self._st = self._hook.state
         self.regs = Regs(uc)
+        self._entry_regs = RegBatch(uc, (*FRAME_REGS, A.UC_ARM_REG_SP, A.UC_ARM_REG_CONTROL))
+        self._entry_out = RegBatch(uc, (A.UC_ARM_REG_SP, A.UC_ARM_REG_LR, A.UC_ARM_REG_XPSR))
+        self._ret_regs = RegBatch(uc, (*FRAME_REGS[:6], A.UC_ARM_REG_SP, A.UC_ARM_REG_XPSR))
+        self._masks = RegBatch(uc, (A.UC_ARM_REG_PRIMASK, A.UC_ARM_REG_BASEPRI))
         self._build_peripherals(hse_present)
         uc.mmio_map(PERIPH_BASE, PERIPH_SIZE, self._mmio_read, PERIPH_BASE, self._mmio_write, PERIPH_BASE)
         uc.mmio_map(PPB_BASE, PPB_SIZE, self._mmio_read, PPB_BASE, self._mmio_write, PPB_BASE)
@@ -502,8 +507,7 @@ class Machine:
         return exc
 
     def _exec_priority(self) -> int:
-        uc = self.uc
-        return self.scs.exec_priority(self.regs.read(A.UC_ARM_REG_PRIMASK), self.regs.read(A.UC_ARM_REG_BASEPRI))
+        return self.scs.exec_priority(*self._masks.read())
 
     def _dispatch(self) -> None:
         """Take the highest pending exception if its priority beats the current one; wake
@@ -512,8 +516,7 @@ class Machine:
         self.irq_wait = False
         if exc is None:
             return
-        uc = self.uc
-        primask, basepri = self.regs.read(A.UC_ARM_REG_PRIMASK), self.regs.read(A.UC_ARM_REG_BASEPRI)
+        primask, basepri = self._masks.read()
         prio = self.scs.group(self.scs.priority(exc))
         if prio < self.scs.exec_priority(primask, basepri):
             self.sleeping = False
@@ -536,33 +539,30 @@ class Machine:
         else:
             if not self.scs.active:
                 self._isr_start = self.cyc
-            ctrl = self.regs.read(A.UC_ARM_REG_CONTROL)
+            vals = self._entry_regs.read()
+            sp, ctrl = vals[8], vals[9]
+            del vals[8:]
             if ctrl & 2:
                 raise EmuError("exception entry with CONTROL.SPSEL=1 (process stack): not modelled")
             fp = self.spec.fp and bool(ctrl & 4)
-            vals = [self.regs.read(r) for r in FRAME_REGS]
             vals[6] = self.pc
-            sp = self.regs.read(A.UC_ARM_REG_SP)
             size = 0x68 if fp else 0x20
             align = (sp >> 2) & 1 if self.scs.ccr & 0x200 else 0
             frame = (sp - size) & ~(align << 2)
-            xpsr = (vals[7] & ~(0x1FF | 0x200)) | (align << 9) | self.ipsr
-            vals[7] = xpsr
-            words = b"".join(v.to_bytes(4, "little") for v in vals)
+            vals[7] = (vals[7] & ~(0x1FF | 0x200)) | (align << 9) | self.ipsr
+            words = struct.pack("<8I", *vals)
             if fp:
                 words += b"".join(self.regs.read(r).to_bytes(4, "little") for r in S_REGS)
                 words += self.regs.read(A.UC_ARM_REG_FPSCR).to_bytes(4, "little") + bytes(4)
                 self.regs.write(A.UC_ARM_REG_CONTROL, ctrl & ~4)
-            try:
-                uc.mem_write(frame, words)
-            except UcError:
-                raise EmuError(f"stack overflow: exception frame at 0x{frame:08x} is outside RAM") from None
+            if not RAM_BASE <= frame and frame + size <= RAM_BASE + self.spec.ram_size:
+                raise EmuError(f"stack overflow: exception frame at 0x{frame:08x} is outside RAM")
+            uc.mem_write(frame, words)
             if frame < self.symbols["_sstack"]:
                 self.faults.append(f"stack below its reserved region (0x{frame:08x}) at cycle {self.cyc}")
-            self.regs.write(A.UC_ARM_REG_SP, frame)
             thread = not self.scs.active
-            self.regs.write(A.UC_ARM_REG_LR, 0xFFFFFFE0 | (0 if fp else 0x10) | (0x9 if thread else 0x1))
-            self.regs.write(A.UC_ARM_REG_XPSR, (vals[7] & 0xF8000000) | 0x01000000)
+            self._entry_out.write((frame, 0xFFFFFFE0 | (0 if fp else 0x10) | (0x9 if thread else 0x1),
+                                   (vals[7] & 0xF8000000) | 0x01000000))
             self.cyc += self.model.exc_entry
         self.scs.on_entry(exc)
         self.ipsr = exc
@@ -588,17 +588,14 @@ class Machine:
         sp = self.regs.read(A.UC_ARM_REG_SP)
         size = 0x68 if fp else 0x20
         raw = bytes(uc.mem_read(sp, size))
-        vals = [int.from_bytes(raw[4 * i:4 * i + 4], "little") for i in range(size // 4)]
-        for r, v in zip(FRAME_REGS[:6], vals[:6]):
-            self.regs.write(r, v)
+        vals = list(struct.unpack_from(f"<{size // 4}I", raw))
         xpsr = vals[7]
         if fp:
             for r, v in zip(S_REGS, vals[8:24]):
                 self.regs.write(r, v)
             self.regs.write(A.UC_ARM_REG_FPSCR, vals[24])
             self.regs.write(A.UC_ARM_REG_CONTROL, self.regs.read(A.UC_ARM_REG_CONTROL) | 4)
-        self.regs.write(A.UC_ARM_REG_SP, sp + size + (4 if xpsr & 0x200 else 0))
-        self.regs.write(A.UC_ARM_REG_XPSR, xpsr & ~0x3FF)
+        self._ret_regs.write((*vals[:6], sp + size + (4 if xpsr & 0x200 else 0), xpsr & ~0x3FF))
         self.ipsr = xpsr & 0x1FF
         self.pc = vals[6] & ~1
         self._st.prev_end = self.pc

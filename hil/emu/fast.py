@@ -158,3 +158,26 @@ class Regs:
     def write(self, reg: int, value: int) -> None:
         self._v.value = value & 0xFFFFFFFF
         self._write(self.h, reg, self._ref)
+
+
+class RegBatch:
+    """A fixed list of 32-bit registers read or written with one uc_reg_*_batch call."""
+
+    def __init__(self, uc, regs):
+        n = len(regs)
+        self.h = uc._uch
+        self.n = n
+        self.ids = (ctypes.c_int * n)(*regs)
+        self.vals = (ctypes.c_uint32 * n)()
+        self.ptrs = (ctypes.c_void_p * n)(*[ctypes.addressof(self.vals) + 4 * i for i in range(n)])
+        self._read = _ucmod.uclib.uc_reg_read_batch
+        self._write = _ucmod.uclib.uc_reg_write_batch
+
+    def read(self) -> list[int]:
+        self._read(self.h, self.ids, self.ptrs, self.n)
+        return list(self.vals)
+
+    def write(self, values) -> None:
+        for i, v in enumerate(values):
+            self.vals[i] = v & 0xFFFFFFFF
+        self._write(self.h, self.ids, self.ptrs, self.n)
