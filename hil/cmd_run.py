@@ -92,6 +92,8 @@ def open_dut(args, codec, controller):
         kw["fd"] = True
     if args.dut in ("emu", "qemu"):
         kw["board"] = args.board
+    if args.dut == "emu" and args.realtime:
+        raise UserError("--realtime: --dut emu runs on its own emulated clock (lockstep only; its timing is in the report)")
     with launch(link=args.link, law_dir=args.law, config=controller.cfg, **kw) as spec:
         with parse_link(spec, log=args.log, fd=args.fd) as link:
             link.dut_profile = getattr(spec, "profile", None)  # --dut emu: cycles, stack (report "device_profile")

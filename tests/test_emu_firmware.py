@@ -296,6 +296,7 @@ def test_hil_run_cli_reports_cycles_and_stack(law_dir, tmp_path):
     (["--board", "f100", "--link", "virtual:x"], "the f100 has no CAN controller"),
     (["--board", "f103", "--link", "virtual:x,fd"], "CAN FD"),
     (["--board", "f405", "--link", "tcp:1234"], "bad link 'tcp:1234'"),
+    (["--board", "f405", "--realtime"], "--realtime: --dut emu runs on its own emulated clock"),
 ])
 def test_bad_emu_options_are_one_line_errors(argv, message, law_dir):
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", SCENARIO, "--dut", "emu", "--steps", "5",
