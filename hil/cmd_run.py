@@ -48,7 +48,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--deadline-ms", type=float, help="a reply later than this after the step start is late (default: one control period with --realtime, else the device timeout limits.timeout_ms; none for --dut reference|qemu in lockstep)")
     p.add_argument("--max-missed", type=int, default=None,
                    help="with --realtime: fail when more control periods than this are missed (default: report only)")
-    p.add_argument("--timeout-ms", type=float, default=250.0, help="no reply within this is a missing reply (default 250)")
+    p.add_argument("--timeout-ms", type=float, default=None,
+                   help="no reply within this is a missing reply (default 250; --dut emu 5000: only a liveness bound there)")
     p.add_argument("--steps", type=int, help="run only the first N steps")
     p.add_argument("--json", metavar="FILE", help="write the report as JSON")
     p.add_argument("--log", metavar="FILE", help="log all traffic (.log = candump -L, .asc, .blf, .csv)")
@@ -144,6 +145,8 @@ def run_command(args) -> int:
         raise UserError(f"--steps must be positive, got {args.steps}")
     if args.tolerance is not None and not (math.isfinite(args.tolerance) and args.tolerance >= 0):
         raise UserError(f"--tolerance must be a finite number >= 0, got {args.tolerance}")
+    if args.timeout_ms is None:
+        args.timeout_ms = 5000.0 if args.dut == "emu" else 250.0
     if not (math.isfinite(args.timeout_ms) and args.timeout_ms > 0):
         raise UserError(f"--timeout-ms must be positive, got {args.timeout_ms}")
     if args.max_missed is not None and args.max_missed < 0:
