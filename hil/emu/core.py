@@ -349,6 +349,11 @@ class Machine:
         addr &= ~1
         old = bytes(self.uc.mem_read(addr, len(data)))
         self.uc.mem_write(addr, data)
+        off = addr - FLASH_BASE
+        if 0 <= off < len(self._flash_image):
+            img = bytearray(self._flash_image)
+            img[off:off + len(data)] = data[:len(img) - off]
+            self._flash_image = bytes(img)
         self.uc.ctl_remove_cache(addr, addr + len(data))
         for a in range(max(FLASH_BASE, addr - 0x100), addr + len(data), 2):   # blocks that may cover it
             slot = (a - FLASH_BASE) >> 1
@@ -447,7 +452,9 @@ class Machine:
                 raise uc._hook_exception
             self.pc = self.regs.read(A.UC_ARM_REG_PC)
             if not self._st.stopped and self._fault_pending is None:
-                hw = int.from_bytes(uc.mem_read(self.pc - 2, 2), "little")
+                off = self.pc - 2 - FLASH_BASE
+                hw = int.from_bytes(self._flash_image[off:off + 2], "little") if 0 <= off < len(self._flash_image) \
+                    else int.from_bytes(uc.mem_read(self.pc - 2, 2), "little")
                 if hw in (0xBF30, 0xBF20):          # WFI / WFE: sleep until an event
                     self.sleeping = True
                     if self.scs.scr & 4:
