@@ -17,6 +17,7 @@ with UC_ERR_EXCEPTION, which is where the return is performed.
 """
 from __future__ import annotations
 
+import ctypes
 import os
 import struct
 
@@ -30,8 +31,8 @@ from . import gpio, rcc
 from .boards import BOARDS, CAN1_BASE, IWDG_BASE, BoardSpec
 from .bxcan import BxCan
 from .cycles import CycleModel
+from .fast import PYLIB as _uclib
 from .fast import BlockHook, RegBatch, Regs
-from unicorn.unicorn_py3.unicorn import uclib as _uclib
 from .iwdg import Iwdg
 from .periph import EmuError
 from .scs import BUSFAULT, HARDFAULT, SCS, USAGEFAULT
@@ -89,6 +90,7 @@ class Machine:
         self._entry_out = RegBatch(uc, (A.UC_ARM_REG_SP, A.UC_ARM_REG_LR, A.UC_ARM_REG_XPSR))
         self._ret_regs = RegBatch(uc, (*FRAME_REGS[:6], A.UC_ARM_REG_SP, A.UC_ARM_REG_XPSR))
         self._masks = RegBatch(uc, (A.UC_ARM_REG_PRIMASK, A.UC_ARM_REG_BASEPRI))
+        self._frame_buf = ctypes.create_string_buffer(0x68)
         self._build_peripherals(hse_present)
         uc.mmio_map(PERIPH_BASE, PERIPH_SIZE, self._mmio_read, PERIPH_BASE, self._mmio_write, PERIPH_BASE)
         uc.mmio_map(PPB_BASE, PPB_SIZE, self._mmio_read, PPB_BASE, self._mmio_write, PPB_BASE)
@@ -564,7 +566,8 @@ class Machine:
                 self.regs.write(A.UC_ARM_REG_CONTROL, ctrl & ~4)
             if not RAM_BASE <= frame and frame + size <= RAM_BASE + self.spec.ram_size:
                 raise EmuError(f"stack overflow: exception frame at 0x{frame:08x} is outside RAM")
-            uc.mem_write(frame, words)
+            if _uclib.uc_mem_write(uc._uch, frame, words, len(words)) != 0:
+                raise EmuError(f"exception frame at 0x{frame:08x}: not writable")
             if frame < self.symbols["_sstack"]:
                 self.faults.append(f"stack below its reserved region (0x{frame:08x}) at cycle {self.cyc}")
             thread = not self.scs.active
@@ -594,7 +597,10 @@ class Machine:
         fp = not exc_return & 0x10
         sp = self.regs.read(A.UC_ARM_REG_SP)
         size = 0x68 if fp else 0x20
-        raw = bytes(uc.mem_read(sp, size))
+        buf = self._frame_buf
+        if _uclib.uc_mem_read(uc._uch, sp, buf, size) != 0:
+            raise EmuError(f"exception return with SP 0x{sp:08x} outside RAM")
+        raw = buf.raw[:size]
         vals = list(struct.unpack_from(f"<{size // 4}I", raw))
         xpsr = vals[7]
         if fp:

@@ -78,6 +78,27 @@ void uprise_block_hook(void *uc, uint64_t addr, uint32_t size, void *user)
 MISS_T = ctypes.CFUNCTYPE(ctypes.c_uint32, ctypes.c_uint64, ctypes.c_uint32)
 
 
+def _gil_holding_lib():
+    """libunicorn through ctypes.PyDLL: its calls keep the GIL. Through CDLL (what the binding
+    uses) every register access releases and re-takes it, and on a loaded machine each
+    hand-over to the harness thread costs a scheduler slice (measured: 137 instead of ~550
+    steps/s). The emulator and the harness alternate in lockstep, so nothing waits for it."""
+    lib = ctypes.PyDLL(_ucmod.uclib._name)
+    h, p = ctypes.c_void_p, ctypes.c_void_p
+    for name, args in (("uc_reg_read", (h, ctypes.c_int, p)), ("uc_reg_write", (h, ctypes.c_int, p)),
+                       ("uc_reg_read_batch", (h, p, p, ctypes.c_int)), ("uc_reg_write_batch", (h, p, p, ctypes.c_int)),
+                       ("uc_emu_start", (h, ctypes.c_uint64, ctypes.c_uint64, ctypes.c_uint64, ctypes.c_size_t)),
+                       ("uc_mem_write", (h, ctypes.c_uint64, p, ctypes.c_size_t)),
+                       ("uc_mem_read", (h, ctypes.c_uint64, p, ctypes.c_size_t))):
+        fn = getattr(lib, name)
+        fn.argtypes = args
+        fn.restype = ctypes.c_int
+    return lib
+
+
+PYLIB = _gil_holding_lib()
+
+
 class State(ctypes.Structure):
     _fields_ = [("cyc", ctypes.c_uint64), ("stop_at", ctypes.c_uint64), ("prev_end", ctypes.c_uint64),
                 ("blocks", ctypes.c_uint64), ("last_block", ctypes.c_uint32), ("stopped", ctypes.c_uint32),
@@ -146,8 +167,8 @@ class Regs:
 
     def __init__(self, uc):
         self.h = uc._uch
-        self._read = _ucmod.uclib.uc_reg_read
-        self._write = _ucmod.uclib.uc_reg_write
+        self._read = PYLIB.uc_reg_read
+        self._write = PYLIB.uc_reg_write
         self._v = ctypes.c_uint32()
         self._ref = ctypes.byref(self._v)
 
@@ -170,8 +191,8 @@ class RegBatch:
         self.ids = (ctypes.c_int * n)(*regs)
         self.vals = (ctypes.c_uint32 * n)()
         self.ptrs = (ctypes.c_void_p * n)(*[ctypes.addressof(self.vals) + 4 * i for i in range(n)])
-        self._read = _ucmod.uclib.uc_reg_read_batch
-        self._write = _ucmod.uclib.uc_reg_write_batch
+        self._read = PYLIB.uc_reg_read_batch
+        self._write = PYLIB.uc_reg_write_batch
 
     def read(self) -> list[int]:
         self._read(self.h, self.ids, self.ptrs, self.n)
