@@ -345,3 +345,15 @@ def test_cycle_model_classes():
     assert m3.block_cost(enc(0xBDF0)).ends_in_branch                      # pop {.., pc}
     assert CycleModel.for_board("f103").taken_branch_penalty == 4         # P=2 + 2 wait states
     assert CycleModel.for_board("f103").block_cost(enc(0x4801)).cycles == 4   # literal load pays the WS
+
+
+def test_cycle_model_fpu_classes():
+    m4 = CycleModel(core="m4")
+    enc = lambda *hw: b"".join(h.to_bytes(2, "little") for h in hw)      # noqa: E731
+    # encodings from arm-none-eabi-as -mcpu=cortex-m4 (Cortex-M4 TRM table 7-1 timings)
+    assert m4.block_cost(enc(0xEE80, 0x0A81)).cycles == 14                # vdiv.f32
+    assert m4.block_cost(enc(0xEEB1, 0x0AE0)).cycles == 14                # vsqrt.f32
+    assert m4.block_cost(enc(0xEE30, 0x0A20)).cycles == 1                 # vadd.f32
+    assert m4.block_cost(enc(0xEE00, 0x0A81)).cycles == 3                 # vmla.f32
+    assert m4.block_cost(enc(0xED90, 0x0A00)).cycles == 2                 # vldr
+    assert m4.block_cost(enc(0xED2D, 0x8A02)).cycles == 3                 # vpush {s16-s17}

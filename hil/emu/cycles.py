@@ -98,7 +98,6 @@ class CycleModel:
         return 1 if prev_ls else 2
 
     def _cost16(self, hw: int, prev_ls: bool) -> tuple[int, bool, bool]:
-        op = hw >> 10
         if (hw & 0xF800) == 0x4800:                       # LDR literal
             return self._ldst(prev_ls) + self.literal_ws, True, False
         if (hw & 0xFF00) == 0x4700:                       # BX / BLX register
@@ -121,7 +120,6 @@ class CycleModel:
             return 1, False, True
         if (hw & 0xF800) == 0xE000:                       # B
             return 1, False, True
-        del op
         return 1, False, False
 
     # -- 32-bit encodings (ARMv7-M ARM A5.3) -------------------------------------------
@@ -160,14 +158,19 @@ class CycleModel:
 
     @staticmethod
     def _cost_fp(hw1: int, hw2: int) -> int:
-        if (hw1 & 0xFE00) == 0xEC00 or (hw1 & 0xFE00) == 0xEC00 | 0x0200 or (hw1 & 0xFF00) == 0xED00:
-            if (hw1 & 0xFF30) in (0xED10, 0xED00):        # VLDR/VSTR
+        """FPv4-SP (Cortex-M4 TRM table 7-1); ARMv7-M ARM A6.4 (extension register load/store)
+        and A6.5 (floating-point data processing)."""
+        if (hw1 & 0xFE00) == 0xEC00:                      # 1110 110x: extension register load/store
+            if (hw1 & 0xFF20) == 0xED00:                  # VLDR/VSTR (P=1, W=0)
                 return 2
-            return 1 + ((hw2 & 0xFF) // (2 if hw2 & 0x100 else 1))  # VLDM/VSTM/VPUSH/VPOP
-        if (hw1 & 0xFFB0) == 0xEE80 and (hw2 & 0x0E50) == 0x0A00:
-            return 14                                     # VDIV
-        if (hw1 & 0xFFBF) == 0xEEB1 and (hw2 & 0x0ED0) == 0x0AC0:
-            return 14                                     # VSQRT
-        if (hw1 & 0xFFB0) == 0xEE00 and (hw2 & 0x0E10) == 0x0A00:
-            return 3                                      # VMLA/VMLS
+            n = hw2 & 0xFF                                # VLDM/VSTM/VPUSH/VPOP: imm8 words
+            return 1 + (n // 2 if hw2 & 0x100 else n)
+        if (hw1 & 0xFF00) == 0xEE00 and (hw2 & 0x0E00) == 0x0A00:   # 1110 1110: VFP data processing
+            opc1 = ((hw1 >> 4) & 0xB)
+            if opc1 == 0x8 and not hw2 & 0x40:            # VDIV
+                return 14
+            if opc1 == 0xB and (hw1 & 0xF) == 0x1 and (hw2 & 0xC0) == 0xC0:   # VSQRT
+                return 14
+            if opc1 in (0x0, 0x1):                        # VMLA/VMLS/VNMLA/VNMLS
+                return 3
         return 1
