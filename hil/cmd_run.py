@@ -3,6 +3,7 @@
 --dut reference  no device: the Python controller answers (a baseline)
 --dut board      the user's device on --link (nothing is started)
 --dut host|qemu  started by hil/dut_host.py / hil/dut_qemu.py, which yield the link to use
+--dut emu        the STM32 ELF of --board in the instruction-level emulator (hil/dut_emu.py)
 
 The loop runs in the compiled engine (hil/engine) whenever the link has a file descriptor
 (serial tty/pty/socket, SocketCAN); lockstep judges correctness only and reports latency,
@@ -25,7 +26,7 @@ from pathlib import Path
 from hil.cmd_sim import _writable, plot_dir
 from host.errors import UserError
 
-DUTS = ("host", "qemu", "board", "reference")
+DUTS = ("host", "qemu", "emu", "board", "reference")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -39,6 +40,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario name (e.g. paper-stabilize) or TOML path")
     p.add_argument("--dut", choices=DUTS, default="reference", help="device under test (default: reference)")
+    p.add_argument("--board", choices=("f405", "f103", "f100"), default="f405",
+                   help="STM32 image for --dut emu|qemu (default f405)")
     p.add_argument("--link", help="socketcan:vcan0 | virtual:NAME | serial:PATH[@BAUD] | serial:socket://HOST:PORT")
     p.add_argument("--fd", action="store_true",
                    help="CAN FD on a CAN link: one 48-byte STATE_FD frame per step (same as a ',fd' link suffix); "
@@ -52,7 +55,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-missed", type=int, default=None,
                    help="with --realtime: fail when more control periods than this are missed (default: report only)")
     p.add_argument("--timeout-ms", type=float, default=None,
-                   help="no reply within this is a missing reply (default 1000 in lockstep, 250 with --realtime)")
+                   help="no reply within this is a missing reply (default 1000 in lockstep, 250 with --realtime; --dut emu 5000: only a liveness bound there)")
     p.add_argument("--bitrate", type=int, default=None,
                    help="CAN (nominal) bit rate for the bus-load figures (default 500000); serial: the baud rate")
     p.add_argument("--data-bitrate", type=int, default=None,
@@ -119,8 +122,13 @@ def open_dut(args, codec, controller):
             with parse_link(spec, log=args.log, fd=args.fd) as link:
                 yield link
         return
+    if args.dut in ("emu", "qemu"):
+        kw["board"] = args.board
+    if args.dut == "emu" and args.realtime:
+        raise UserError("--realtime: --dut emu runs on its own emulated clock (lockstep only; its timing is in the report)")
     with launch(link=args.link, law_dir=args.law, config=controller.cfg, **kw) as spec:
         with parse_link(spec, log=args.log, fd=args.fd) as link:
+            link.dut_profile = getattr(spec, "profile", None)  # --dut emu: cycles, stack (report "device_profile")
             yield link
 
 
@@ -186,7 +194,7 @@ def _deadline(args, cfg) -> float | None:
         return float("inf")
     if args.realtime:
         return None
-    if args.dut == "qemu":
+    if args.dut in ("qemu", "emu"):   # emulated devices: their time is their own
         return float("inf")
     return cfg.limits.timeout_ms / 1e3
 
@@ -215,7 +223,7 @@ def run_command(args) -> int:
     if args.tolerance is not None and not (math.isfinite(args.tolerance) and args.tolerance >= 0):
         raise UserError(f"--tolerance must be a finite number >= 0, got {args.tolerance}")
     if args.timeout_ms is None:
-        args.timeout_ms = 250.0 if args.realtime else 1000.0
+        args.timeout_ms = 5000.0 if args.dut == "emu" else 250.0 if args.realtime else 1000.0
     if not (math.isfinite(args.timeout_ms) and args.timeout_ms > 0):
         raise UserError(f"--timeout-ms must be positive, got {args.timeout_ms}")
     for name in ("bitrate", "data_bitrate"):
@@ -241,7 +249,7 @@ def run_command(args) -> int:
     if args.plot:
         plot_dir(args.plot)
     scenario = load_scenario(args.scenario)
-    if args.law is None and args.dut in ("host", "qemu"):
+    if args.law is None and args.dut in ("host", "qemu", "emu"):
         import shutil
 
         args.law = str(_generate_law(args.dut, scenario.config))
@@ -301,6 +309,8 @@ def _run(args, scenario) -> int:
         else:
             runner = Runner(scenario, link, law, opts, label=f"{args.dut} {scenario.name}")
         rep = runner.run()          # a link lost mid-run is in the report (aborted), not raised
+        if callable(getattr(link, "dut_profile", None)):
+            rep["device_profile"] = link.dut_profile()     # --dut emu: cycles, stack
         rep["dut"] = args.dut
         rep["bus"] = bus
     # the report first: a reader that stops after the first line (| head) still gets the file
@@ -315,6 +325,11 @@ def _run(args, scenario) -> int:
         from hil.inject import summary_lines as inject_lines
 
         for line in inject_lines(rep["injection"]):
+            print(line)
+    if "device_profile" in rep:
+        from hil.dut_emu import profile_lines
+
+        for line in profile_lines(rep["device_profile"]):
             print(line)
     if rep.get("bus"):
         print(f"  bus: {_bus_text(rep['bus'])}")
