@@ -270,7 +270,7 @@ def _run(args, scenario) -> int:
     if args.dut == "reference" and want == "auto":
         want = "off"
     accept = ()
-    if args.dut == "qemu":          # its image may be built with the longer QEMU TIMEOUT (hil/dut_qemu.py)
+    if args.dut in ("qemu", "emu"):  # an image may be built with the longer QEMU TIMEOUT (hil/dut_qemu.py)
         from hil.dut_qemu import QEMU_TIMEOUT_MS
 
         if scenario.config.limits.timeout_ms < QEMU_TIMEOUT_MS:

@@ -194,6 +194,7 @@ class Runner:
         ticks = math.ceil(timeout_ms * 1e-3 * self.cfg.rate.control_hz - 1e-9)
         self._timeout_earliest = max(ticks - 1, 0) * self.dt * (1.0 - CLOCK_SLACK)
         self.fd = bool(getattr(link, "fd", False))  # CAN FD link: one STATE_FD frame per step
+        self._bad_before_sync: int | None = None     # serial, Python loop: see _analyse
 
     @property
     def done(self) -> bool:
@@ -353,6 +354,8 @@ class Runner:
             if got is None:
                 return None, math.inf
             t_rx = time.perf_counter()
+            if self._bad_before_sync is None and hasattr(self.link, "decoder"):
+                self._bad_before_sync = self.link.decoder.stats.bad_packets
             can_id, data = got
             try:
                 msg = self.codec.decode_reply(can_id, data)
@@ -401,7 +404,9 @@ class Runner:
         self._analyse_events(tr)
         st.bad_packets = tr.counts.get("bad_packets", 0)
         if tr.engine == "python" and hasattr(self.link, "decoder"):
-            st.bad_packets = self.link.decoder.stats.bad_packets
+            # bad packets before the first good one: we opened the stream mid-packet
+            total = self.link.decoder.stats.bad_packets
+            st.bad_packets = total - (self._bad_before_sync if self._bad_before_sync is not None else total)
         idx = np.flatnonzero(got)
         raw, tau_raw = tr.raw[idx], tr.tau_raw[idx]
         flags, fault = tr.flags[idx], tr.fault[idx]

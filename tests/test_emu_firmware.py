@@ -38,11 +38,20 @@ SCENARIO = "paper-stabilize"
 REPLY_TIMEOUT_S = 10.0     # liveness only: emulated time decides every verdict
 
 
+def _law_cfg():
+    # the QEMU images need a long TIMEOUT (hil/dut_qemu.py); the same law serves both emulators
+    return load_config().replace(limits={"timeout_ms": dut_qemu.QEMU_TIMEOUT_MS})
+
+
+def _device_torques(runner) -> list[float]:
+    """The device's torque per step, N m (0 where no reply came)."""
+    tr = runner.trace
+    return list(tr.tau_raw[:tr.steps] * 2.0 ** -runner.law.qformats["tau"])
+
+
 @pytest.fixture(scope="module")
 def law_dir(tmp_path_factory):
-    # the QEMU images need a long TIMEOUT (hil/dut_qemu.py); the same law serves both emulators
-    cfg = load_config().replace(limits={"timeout_ms": dut_qemu.QEMU_TIMEOUT_MS})
-    return generate(cfg, tmp_path_factory.mktemp("law"))
+    return generate(_law_cfg(), tmp_path_factory.mktemp("law"))
 
 
 @pytest.fixture(scope="module")
@@ -53,9 +62,9 @@ def builds(law_dir, tmp_path_factory):
 def closed_loop(elf, board, link, law_dir, steps=None):
     """Runner against an EmuDut; returns (report, profile, device torques)."""
     sc = load_scenario(SCENARIO)
-    law, _ = load_law(str(law_dir), "on", sc.config)
+    law, _ = load_law(str(law_dir), "on", sc.config, also_accept=(_law_cfg().digest(),))
     opts = RunOptions(steps=steps, reply_timeout=REPLY_TIMEOUT_S, tolerance=law.tolerance, check_cffi=True,
-                      progress=False, deadline=float("inf"), keep_trace=True)
+                      progress=False, deadline=float("inf"))
     with dut_emu.EmuDut(elf, board, control_hz=sc.config.rate.control_hz) as dut:
         spec = dut.start(link)
         with parse_link(spec) as lk:
@@ -63,7 +72,7 @@ def closed_loop(elf, board, link, law_dir, steps=None):
             rep = runner.run()
         prof = dut.profile()
         steps_cycles = list(dut.session.steps)
-    return rep, prof, [row[3] for row in runner.trace_rows], steps_cycles
+    return rep, prof, _device_torques(runner), steps_cycles
 
 
 def assert_all_checks(rep, n):
@@ -115,9 +124,9 @@ def test_qemu_and_emulator_give_the_same_torques(board, emu_runs, builds, law_di
     if shutil.which("qemu-system-arm") is None:
         pytest.skip("qemu-system-arm missing (./run setup installs it)")
     sc = load_scenario(SCENARIO)
-    law, _ = load_law(str(law_dir), "on", sc.config)
+    law, _ = load_law(str(law_dir), "on", sc.config, also_accept=(_law_cfg().digest(),))
     opts = RunOptions(reply_timeout=REPLY_TIMEOUT_S, tolerance=law.tolerance, progress=False,
-                      deadline=float("inf"), keep_trace=True)
+                      deadline=float("inf"))
     with dut_qemu.QemuDut(builds[board].elf, board) as q:
         q.start()
         q.connect(sync=True)
@@ -126,7 +135,7 @@ def test_qemu_and_emulator_give_the_same_torques(board, emu_runs, builds, law_di
             runner = Runner(sc, lk, law, opts, label=f"qemu {board}")
             rep = runner.run()
     assert rep["pass"], rep["failures"]
-    qemu_taus = [row[3] for row in runner.trace_rows]
+    qemu_taus = _device_torques(runner)
     emu_taus = emu_runs[(board, "serial")][2]
     assert len(qemu_taus) == len(emu_taus) == sc.n_steps
     first = next((i for i, (a, b) in enumerate(zip(qemu_taus, emu_taus)) if a != b), None)
@@ -147,7 +156,7 @@ class CanHost:
         import can
 
         sc = load_scenario(SCENARIO)
-        law, _ = load_law(str(law_dir), "off", sc.config)
+        law, _ = load_law(str(law_dir), "off", sc.config, also_accept=(_law_cfg().digest(),))
         self.codec = Codec(law.qformats)
         self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self.can = can

@@ -25,7 +25,38 @@ static struct {
     uint16_t step_seq;
     int last_ok;           /* the last step handled was valid */
     uint32_t ticks_since_ok;
+    /* freshness (docs/firmware.md "Freshness"): the seq window and the age of pending parts */
+    int seq_valid;
+    uint16_t last_seq;
+    int had_step;          /* a complete fresh step has run: TIMEOUT can fire */
+    uint32_t ticks_since_commit;
+    uint32_t parts_age;
 } m;
+
+#define SEQ_WINDOW 16u
+
+static void drop_parts(void)
+{
+    m.parts = 0;
+    m.parts_age = 0;
+}
+
+/* A COMMIT / STATE_FD is fresh when RESET or 1..SEQ_WINDOW ahead of the last fresh one. */
+static int fresh(uint16_t seq, uint8_t cmd)
+{
+    if (cmd == UPRISE_CMD_RESET || !m.seq_valid) {
+        return 1;
+    }
+    uint16_t ahead = (uint16_t)(seq - m.last_seq);
+    return ahead >= 1u && ahead <= SEQ_WINDOW;
+}
+
+static void accept_seq(uint16_t seq)
+{
+    m.seq_valid = 1;
+    m.last_seq = seq;
+    m.ticks_since_commit = 0;
+}
 
 void shadow_fail(const char *what)
 {
@@ -67,6 +98,7 @@ static void begin_step(const int32_t *in, uint8_t cmd, uint16_t seq)
     m.in_step = 1;
     m.step_ok = ok && !m.latched;
     m.step_seq = seq;
+    m.had_step = 1;          /* a complete step: the app's TIMEOUT can fire from now on */
 }
 
 static void end_step(void)
@@ -81,6 +113,7 @@ static void end_step(void)
 void app_on_bad_frame(void)
 {
     shadow_bad_frames++;
+    drop_parts();
     real_app_on_bad_frame();
 }
 
@@ -101,6 +134,9 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
     default: break;
     }
     if (part >= 0 && len == 8u) {
+        if (m.parts == 0) {
+            m.parts_age = 0;
+        }
         m.parts |= (uint8_t)(1u << part);
         m.in[2 * part] = get_i32(data);
         m.in[2 * part + 1] = get_i32(data + 4);
@@ -109,6 +145,12 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
     }
     if (id == UPRISE_ID_COMMIT && len == 8u && data[2] <= 1u) {
         uint16_t seq = (uint16_t)(data[0] | (data[1] << 8));
+        if (!fresh(seq, data[2])) {  /* a replay: no step at all, its parts are gone */
+            drop_parts();
+            real_app_on_frame(id, data, len);
+            return;
+        }
+        accept_seq(seq);
         if (m.parts == 0xFu) {
             begin_step(m.in, data[2], seq);
         } else {              /* INCOMPLETE: no torque, nothing latched or cleared */
@@ -116,7 +158,7 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
             m.step_ok = 0;
             m.step_seq = seq;
         }
-        m.parts = 0;
+        drop_parts();
         real_app_on_frame(id, data, len);
         end_step();
         return;
@@ -131,14 +173,21 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
             for (int i = 0; i < 8; i++) {
                 in[i] = get_i32(data + 4 * i);
             }
-            m.parts = 0;
-            begin_step(in, data[34], (uint16_t)(data[32] | (data[33] << 8)));
+            uint16_t seq = (uint16_t)(data[32] | (data[33] << 8));
+            drop_parts();
+            if (!fresh(seq, data[34])) {
+                real_app_on_frame(id, data, len);
+                return;
+            }
+            accept_seq(seq);
+            begin_step(in, data[34], seq);
             real_app_on_frame(id, data, len);
             end_step();
             return;
         }
     }
-    real_app_on_frame(id, data, len);   /* anything else must change nothing torque-wise */
+    drop_parts();                       /* anything else is a bad frame: the parts are gone */
+    real_app_on_frame(id, data, len);   /* ... and it must change nothing else torque-wise */
 }
 
 void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
@@ -178,6 +227,18 @@ void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
 
 void shadow_tick(void)
 {
+    if (m.parts != 0) {        /* parts as old as the timeout are dropped */
+        m.parts_age++;
+        if (m.parts_age >= UPRISE_TIMEOUT_TICKS) {
+            drop_parts();
+        }
+    }
+    if (m.had_step && m.ticks_since_commit < UPRISE_TIMEOUT_TICKS) {
+        m.ticks_since_commit++;
+        if (m.ticks_since_commit >= UPRISE_TIMEOUT_TICKS) {
+            drop_parts();      /* TIMEOUT */
+        }
+    }
     app_on_tick();
     if (m.ticks_since_ok < 0xFFFFFFFFu) {
         m.ticks_since_ok++;

@@ -237,11 +237,13 @@ def run_engine(lib, trace, link, kind_fd, scenario, qformats, *, realtime: bool,
                         for f in frames[0:min(int(r.frames_n), int(r.frames_cap))]]
     trace.t0 = float(r.t0)
     trace.counts = {name: int(getattr(r, name)) for name in (
-        "tx_frames", "rx_frames", "status_frames", "bad_frames", "rx_packets", "bad_packets", "stale", "no_reply",
+        "tx_frames", "rx_frames", "status_frames", "bad_frames", "rx_packets", "bad_packets", "resync_packets", "stale", "no_reply",
         "missed_loop", "missed_device", "tx_short")}
     if rc == C.ENG_ABORT:
         why = ABORT_REASONS.get(int(r.abort_code), f"code {int(r.abort_code)}")
-        if r.abort_errno:
+        if int(r.abort_errno) == -1:
+            why += " (the other end closed the connection)"
+        elif r.abort_errno:
             why += f" ({os.strerror(int(r.abort_errno))})"
         trace.aborted = f"{why} at step {trace.steps}"
     return r

@@ -36,7 +36,8 @@
 static eng_run_t *g_run;        /* the run the serial decoder's upcalls report to */
 static serlink_t g_ser;         /* harness-side decoder state (its tx side is unused) */
 static int g_reply_seq = -1;    /* seq awaited, -1: none */
-static int g_is_socket;         /* serial over TCP (QEMU): read() == 0 is EOF, not "no data" */
+static int g_is_socket;
+static int g_synced;            /* serial: a good packet has been decoded */         /* serial over TCP (QEMU): read() == 0 is EOF, not "no data" */
 static int g_got;               /* TORQUE(g_reply_seq) arrived */
 static uint8_t g_flags, g_fault;
 static int32_t g_tau;
@@ -139,11 +140,16 @@ static void on_reply(eng_run_t *r, uint32_t id, const uint8_t *data, uint8_t len
 /* serlink's upcalls (firmware/common/serlink.c), here on the harness side of the link. */
 void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
 {
+    g_synced = 1;
     on_reply(g_run, id, data, len);
 }
 
 void app_on_bad_frame(void)
 {
+    if (!g_synced) { /* the stream was opened in the middle of a packet: resynchronising */
+        g_run->resync_packets++;
+        return;
+    }
     g_run->bad_packets++;
     event(g_run, EV_BAD_PACKET, 0, 0);
 }
@@ -251,7 +257,7 @@ static int drain(eng_run_t *r)
                 if (!g_is_socket) {
                     return 0; /* a raw tty (VMIN = VTIME = 0) with nothing to read */
                 }
-                r->abort_errno = ECONNRESET;
+                r->abort_errno = -1;
                 return -1; /* a socket at EOF: the device closed the connection */
             }
             if (n < 0) {
@@ -316,7 +322,7 @@ static int wait_reply(eng_run_t *r, double until)
             return -2; /* a signal came while we were not in a system call: handle it now */
         }
         if (n > 0 && (pf[0].revents & POLLIN) == 0 && (pf[0].revents & (POLLHUP | POLLERR | POLLNVAL)) != 0) {
-            r->abort_errno = EPIPE;
+            r->abort_errno = -1;
             return -1; /* the device end closed (a pty whose master is gone) */
         }
     }
@@ -362,6 +368,7 @@ int eng_run(eng_run_t *r)
     if (!r->started) {
         struct stat sb;
         serlink_init(&g_ser, 0);
+        g_synced = 0;
         g_is_socket = fstat(r->fd, &sb) == 0 && S_ISSOCK(sb.st_mode);
         r->t0 = eng_now();
         r->anchor = r->t0;

@@ -89,7 +89,8 @@ typedef struct {
     int64_t status_frames;
     int64_t bad_frames;
     int64_t rx_packets;    /* serial: packets that ended (good or bad) */
-    int64_t bad_packets;
+    int64_t bad_packets;   /* serial: bad packets after the first good one */
+    int64_t resync_packets; /* serial: bad packets before it (we opened the link mid-packet) */
     int64_t stale;
     int64_t no_reply;
     int64_t missed_loop;   /* real time: periods lost by the loop itself */
@@ -97,7 +98,7 @@ typedef struct {
     int64_t tx_short;      /* writes that could not complete at once (EAGAIN) */
     int32_t prev_late;
     int32_t abort_code;
-    int32_t abort_errno;
+    int32_t abort_errno;   /* errno of the failed call; -1: the other end closed the connection */
     int32_t started;
     int32_t waiting;       /* 1: step k went out at cur_send, its reply is awaited */
     double cur_send;
