@@ -249,7 +249,7 @@ def test_parts_age_out_even_without_a_timeout(host, law_dir):
     """Before any step there is no TIMEOUT to clear them: the parts age out after two ticks."""
     port, rd = host
     port.write(packet(_parts_only((0, 0, _theta(law_dir, 0.3), 0, 0, 0, 0, 0))))
-    time.sleep(0.05)
+    time.sleep(0.5)      # 20 ticks of the host port, which only counts ticks while it gets a CPU
     port.write(packet(_commit(3, cmd=1)))
     assert torque(rd) == (3, 0, FAULT["INCOMPLETE"], 0)
 

@@ -151,6 +151,12 @@ def test_stm32_image_in_qemu_over_serial(tmp_path):
           f"p50 {rep['latency_ms']['p50']} ms, p99 {rep['latency_ms']['p99']} ms")
 
 
+#: Our own pauses in these tests. The host port counts its ticks only while it gets a CPU
+#: (it drops missed ticks, see firmware/hostport/main.c), so on a busy machine a 60 ms pause
+#: may give it fewer than the 20 ticks of its TIMEOUT; 0.3 s gives it enough however loaded.
+PAUSE_S = 0.3
+
+
 class StallingLink:
     """Our side pauses (before the frames of one step): the device must say TIMEOUT, and the
     runner must recognise it as its own stall, not as a device fault."""
@@ -170,10 +176,10 @@ class StallingLink:
 
 def test_own_stall_gives_device_timeout_that_is_not_a_failure(law_dir):
     rep, _ = run_closed_loop("paper-stabilize", dut_host.launch, "pty", law_dir, steps=300,
-                             wrap=lambda lk: StallingLink(lk, 150, 0.06))
+                             wrap=lambda lk: StallingLink(lk, 150, PAUSE_S))
     assert rep["pass"], rep["failures"]
     assert rep["faults_seen"] == {}
-    # the 60 ms pause before step 149 must show up; a loaded machine may add pauses of its own
+    # the pause before step 149 must show up; a loaded machine may add pauses of its own
     stalls = [e for e in rep["events"] if e["kind"] == "harness_stall"]
     assert rep["harness_stalls"] == len(stalls) >= 1
     assert any(e["step"] == 149 for e in stalls), stalls
@@ -193,11 +199,11 @@ class SplittingLink(StallingLink):
 
 
 def test_own_pause_inside_a_step_gives_incomplete_that_is_not_a_failure(law_dir):
-    """The firmware drops parts as old as its timeout; a 60 ms pause of ours between the
+    """The firmware drops parts as old as its timeout; a 0.3 s pause of ours between the
     parts of step 149 and its COMMIT makes it answer INCOMPLETE (zero torque) after a
     TIMEOUT, and the runner proves that a correct device had to."""
     rep, _ = run_closed_loop("paper-stabilize", dut_host.launch, "pty", law_dir, steps=300,
-                             wrap=lambda lk: SplittingLink(lk, 150, 0.06))
+                             wrap=lambda lk: SplittingLink(lk, 150, PAUSE_S))
     assert rep["pass"], rep["failures"]
     assert rep["faults_seen"] == {} and rep["fault_steps"] == 0
     assert any(e["kind"] == "harness_stall" and e["step"] == 149 and "INCOMPLETE" in e["detail"]
@@ -225,13 +231,13 @@ def test_lockstep_never_fails_on_latency(law_dir):
 
 
 def test_pause_inside_the_compiled_loop_is_excused_and_the_run_resumes(law_dir):
-    """A signal interrupts the engine mid-run; its handler pauses 60 ms (longer than the
+    """A signal interrupts the engine mid-run; its handler pauses 0.3 s (longer than the
     device's 20 ms TIMEOUT); the engine resumes where it stopped. The device rightly reports
     TIMEOUT; the harness proves the pause was long enough and excuses it."""
     import signal
 
-    old = signal.signal(signal.SIGALRM, lambda *_: time.sleep(0.06))
-    signal.setitimer(signal.ITIMER_REAL, 0.25, 0.25)   # every 0.25 s, during the run too
+    old = signal.signal(signal.SIGALRM, lambda *_: time.sleep(PAUSE_S))
+    signal.setitimer(signal.ITIMER_REAL, 0.5, 0.5)     # every 0.5 s, during the run too
     try:
         rep, trace = run_closed_loop("paper-stabilize", dut_host.launch, "pty", law_dir)
     finally:

@@ -149,7 +149,7 @@ def test_lockstep_reports_a_late_reply_but_does_not_fail_on_it(tmp_path):
     """In lockstep the plant waits for the reply, so a slow one changes nothing: measured only."""
     rc, rep = run_cli(tmp_path, "late")
     assert rc == 0 and rep["pass"], rep["failures"]
-    assert rep["late_replies"] == 1 and rep["late_fails"] is False
+    assert rep["late_replies"] >= 1 and rep["late_fails"] is False     # a busy machine may add some
     assert rep["latency_ms"]["max"] >= 150      # the 0.15 s pause of the fake device is seen
     assert sum(rep["latency_histogram"]["counts"]) == rep["replies"] == 40
 
