@@ -331,8 +331,8 @@ int main(int argc, char **argv)
             die("poll", strerror(errno));
         }
         run_due_tick(&next_tick, period_ns);
-        if ((p[0].revents & POLLOUT) != 0) {
-            txq_drain();
+        if (g_txq_len > 0u) {
+            txq_drain(); /* on POLLOUT, and at every pass anyway: never rely on a pty's wake-up */
         }
         if ((p[0].revents & POLLIN) != 0) {
             handle_rx();
