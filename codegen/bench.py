@@ -181,7 +181,7 @@ def run(cfg, kind: str = "random", n: int = 300, out=sys.stdout, tau_error: floa
         search: bool = True) -> dict:
     """Instruction counts and accuracy; search: also the targeted worst case of the fixed law."""
     from codegen.generate import generate
-    from host.claw import load
+    from codegen.claw import load
     from host.controller import make_controller
 
     phys = states(cfg, kind, n)

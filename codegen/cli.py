@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"generated {law_dir}")
         if a.cmd == "build" and a.target == "host":
             from codegen.firmware import build_hostport
-            from host.claw import build
+            from codegen.claw import build
 
             print(f"cffi module {build(law_dir)}")
             print(f"host port {build_hostport(law_dir, law_dir / 'hostport')}")

@@ -196,7 +196,7 @@ def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> di
         "theta_fall_raw": d.theta_fall_raw,
         "control_hz": cfg.rate.control_hz,
         "timeout_ms": cfg.limits.timeout_ms,      # the firmware's TIMEOUT: the harness must know it
-        "rounding": {"inputs": "half away from zero (host.claw.quantize)",
+        "rounding": {"inputs": "half away from zero (codegen.claw.quantize)",
                      "internal": ("to nearest, ties away from zero (exactly odd)" if d.rounding == "symmetric"
                                   else "to nearest, ties up"),
                      "tau": "to nearest, ties away from zero"},

@@ -536,7 +536,7 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     env_bound = {"x": env.x, "x_d": env.x, "xdot": env.xdot, "xdot_d": env.xdot, "xddot_d": env.xddot_d,
                  "theta": env.theta, "thetadot": env.thetadot, "phi": env.phi}
     # The envelope's edges are inside: the raw limit is the edge quantised as the inputs are
-    # (half away from zero, host.claw.quantize), and the analysis covers up to that raw value.
+    # (half away from zero, codegen.claw.quantize), and the analysis covers up to that raw value.
     env_raw = {n: _qraw(env_bound[n], qin[n]) for n in WIRE}
     x_err_raw = _qraw(env.x_err, qin["x"])
     eb = {n: env_raw[n] / 2.0 ** qin[n] for n in WIRE}

@@ -59,7 +59,7 @@ def row(cfg, label: str, law_dir: Path, work: Path, raw: np.ndarray, search: dic
         arith: str = "fixed") -> dict:
     from codegen.bench import count
     from codegen.search import worst_case
-    from host.claw import load
+    from codegen.claw import load
     from host.scenario import load_scenario
 
     law = load(law_dir)
@@ -93,7 +93,7 @@ def run(cfg, budgets=BUDGETS, n: int = 200, quick: bool = False, loops: bool = T
     from codegen.bench import states
     from codegen.generate import generate
     from codegen.synth import synthesize
-    from host.claw import quantize
+    from codegen.claw import quantize
 
     search = dict(n_phi=16, n_random=500, refine=3, iters=20) if quick else dict(n_phi=128, n_random=20000, refine=12,
                                                                                   iters=80)

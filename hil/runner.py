@@ -55,7 +55,7 @@ class Law:
     """What the runner needs to know about the generated law."""
     qformats: dict[str, int]
     tolerance: float | None = None
-    claw: Any = None                  # host.claw object with .step(raw) -> (tau_raw, flags)
+    claw: Any = None                  # codegen.claw object with .step(raw) -> (tau_raw, flags)
     source: str = "default"
     timeout_ms: float | None = None   # the device's TIMEOUT as built (manifest); None = the scenario's
 
@@ -110,11 +110,11 @@ def load_law(law_dir: str | None, want_cffi: str = "auto", cfg=None, also_accept
         reason = "disabled by --cffi off"
     else:
         try:
-            from host import claw as claw_mod
+            from codegen import claw as claw_mod
 
             law.claw = claw_mod.load(str(d))
         except (ImportError, AttributeError) as exc:
-            reason = f"host.claw not available ({exc})"
+            reason = f"codegen.claw not available ({exc})"
         except UserError as exc:
             reason = f"cffi build failed: {exc}"
         if law.claw is None and want_cffi == "on":

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from host.claw import build, sanitizer_env
+from codegen.claw import build, sanitizer_env
 from host.config import load_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -18,7 +18,7 @@ pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not ins
 
 SCRIPT = textwrap.dedent("""
     import sys, numpy as np
-    from host.claw import Law, build
+    from codegen.claw import Law, build
     from host.config import load_config
     from codegen.bench import states
     law_dir = sys.argv[1]

@@ -116,7 +116,7 @@ def test_cli_missing_arm_toolchain_names_the_packages(tmp_path, capsys, monkeypa
 @pytest.mark.parametrize("pq", [(9, 5), (13, 9)])
 def test_other_exponents(tmp_path, pq):
     """rho = 5/9 and 9/13 (q < p: the floored negative power and a separate |e|^rho)."""
-    from host.claw import FLAG_ENVELOPE, load
+    from codegen.claw import FLAG_ENVELOPE, load
     from host.controller import make_controller
     from codegen.bench import states
 
@@ -135,7 +135,7 @@ def test_other_exponents(tmp_path, pq):
 
 @pytest.mark.skipif(GCC is None, reason="gcc not installed")
 def test_symmetric_rounding_is_exactly_odd(tmp_path):
-    from host.claw import load
+    from codegen.claw import load
 
     d = generate(load_config(), tmp_path / "sym", rounding="symmetric", proto=False)
     law = load(d)

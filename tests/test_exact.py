@@ -118,7 +118,7 @@ def test_c_crc16_check_value_and_python(common):
 # -- the approximation helpers, bit for bit ---------------------------------------------------
 
 def test_c_helpers_equal_their_python_models_bit_for_bit():
-    from host.claw import load
+    from codegen.claw import load
 
     cfg = load_config()
     d = design(cfg)

@@ -225,7 +225,10 @@ def run_script(port, script, window=3, timeout_s=5.0):
         if got:
             last = time.monotonic()
         elif time.monotonic() - last > timeout_s:
-            raise TimeoutError(f"no TORQUE for {timeout_s} s after {len(torques)}/{expected} replies")
+            raise TimeoutError(f"no TORQUE for {timeout_s} s after {len(torques)}/{expected} replies; "
+                               f"sent up to script item {i}, {outstanding} outstanding, last replies "
+                               f"{torques[-3:]}, last STATUS (fault, mode, last_seq, rx, bad) {statuses[-3:]}, "
+                               f"undecodable packets {len(rd.bad)}: {rd.bad[-2:]}")
     return torques, statuses
 
 

@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-from host.claw import load
+from codegen.claw import load
 from host.scenario import load_scenario
 from host.sim import ClosedLoop, simulate
 

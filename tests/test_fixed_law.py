@@ -1,4 +1,4 @@
-"""The generated C law (through host.claw) against the float64 reference and its contract."""
+"""The generated C law (through codegen.claw) against the float64 reference and its contract."""
 from __future__ import annotations
 
 import shutil
@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from codegen.bench import states
-from host.claw import FLAG_ENVELOPE, FLAG_OVERFLOW, FLAG_REJECTED, FLAG_SATURATED, ORDER, load, quantize
+from codegen.claw import FLAG_ENVELOPE, FLAG_OVERFLOW, FLAG_REJECTED, FLAG_SATURATED, ORDER, load, quantize
 from host.config import load_config
 from host.controller import make_controller
 

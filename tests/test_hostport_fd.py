@@ -40,7 +40,7 @@ def exe(law_dir, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def claw(law_dir):
-    from host import claw as claw_mod
+    from codegen import claw as claw_mod
 
     return claw_mod.load(str(law_dir))
 

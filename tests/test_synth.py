@@ -16,7 +16,7 @@ from codegen.generate import generate
 from codegen.numeric import WIRE, Plan, build_law
 from codegen.proof import Replay, prove
 from codegen.search import worst_case
-from host.claw import FLAG_ENVELOPE, load
+from codegen.claw import FLAG_ENVELOPE, load
 from host.config import load_config
 from host.controller import make_controller
 from host.errors import ConfigError

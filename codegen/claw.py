@@ -1,6 +1,6 @@
 """The generated C law inside Python: a cffi (API mode) build of exactly the generated files.
 
-    from host.claw import load
+    from codegen.claw import load
     law = load(cfg)                        # generate (cached) + build (cached) + import
     tau_raw, flags = law.step(law.quantize(dict(x=0.0, xdot=0.0, theta=0.1, ...)))
     tau, flags = law.step_batch(law.quantize(states))   # (N, 8) int32, the loop runs in C
@@ -31,8 +31,7 @@ import numpy as np
 
 from host.errors import UserError
 
-ROOT = Path(__file__).resolve().parent.parent
-from codegen.paths import BUILD_DIR  # noqa: E402 -- checkout build/ or the user's cache
+from codegen.paths import BUILD_DIR  # checkout build/ or the user's cache
 ORDER = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
 FLAG_SATURATED, FLAG_ENVELOPE, FLAG_REJECTED, FLAG_OVERFLOW = 1, 2, 4, 8
 INT32_MAX = (1 << 31) - 1
@@ -268,7 +267,7 @@ def quantize(arr, q) -> np.ndarray:
 def generator_hash() -> str:
     """Hash of the generator's code and templates: a changed generator regenerates."""
     h = hashlib.sha256()
-    cg = ROOT / "codegen"
+    cg = Path(__file__).resolve().parent
     for p in sorted([*cg.glob("*.py"), *(cg / "templates").glob("uprise_law*.j2"), *(cg / "templates").glob("uprise_fix*.j2")]):
         h.update(p.name.encode() + b"\0" + p.read_bytes())
     return h.hexdigest()
