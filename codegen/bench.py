@@ -7,7 +7,7 @@ Compiles uprise_law.c with arm-none-eabi-gcc -O2 (fixed-point and float32; float
 soft-float on M3 and uses the FPU on M4F), links it bare-metal at 0x08000000, and runs
 ``uprise_law_step`` in unicorn (UC_MODE_THUMB + ctl_set_cpu_model, so the M3 really rejects
 FPU/DSP instructions) once per state, counting instructions with a block hook that decodes
-Thumb-2 widths (docs: /work/shared/notes/counting-instructions.md). These are
+Thumb-2 widths (a 32-bit Thumb-2 instruction starts with 0b11101/0b11110/0b11111). These are
 *instructions*, not cycles. Also prints code sizes (arm-none-eabi-size) and the accuracy of
 both variants against the float64 reference on the same states.
 """

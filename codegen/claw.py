@@ -5,10 +5,9 @@
     tau_raw, flags = law.step(law.quantize(dict(x=0.0, xdot=0.0, theta=0.1, ...)))
     tau, flags = law.step_batch(law.quantize(states))   # (N, 8) int32, the loop runs in C
 
-Raw vectors are in the order of ``uprise_law_in_t``: x, xdot, theta, thetadot, x_d, xdot_d,
-xddot_d, phi. ``quantize`` rounds physical values half away from zero
-(raw = sign(v) floor(|v| 2^q + 1/2)), saturating to +-INT32_MAX; the HIL harness uses the
-same function. Builds are cached in ``build/claw/<hash>`` (hash of the generated C files,
+Raw vectors are in the order of ``uprise_law_in_t``, the signal contract's (host/signals.py),
+from which the cffi declarations and the batch glue below are derived. ``quantize`` is
+``host.signals.quantize``, the one quantiser the harness uses too. Builds are cached in ``build/claw/<hash>`` (hash of the generated C files,
 the compiler flags and this module's C glue), so a changed configuration or template
 rebuilds and an unchanged one imports at once. ``sanitize=True`` compiles with
 -fsanitize=undefined,address -fno-sanitize-recover=all; such a module can only be imported
@@ -19,7 +18,6 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
-import json
 import os
 import shutil
 import subprocess
@@ -29,12 +27,15 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from host.errors import UserError
-
+from codegen.manifest import read_manifest
 from codegen.paths import BUILD_DIR  # checkout build/ or the user's cache
-ORDER = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
+from host import signals
+from host.errors import UserError
+from host.signals import quantize  # noqa: F401 -- re-exported: the law's quantiser
+ORDER = signals.NAMES
+N_IN = len(ORDER)
 FLAG_SATURATED, FLAG_ENVELOPE, FLAG_REJECTED, FLAG_OVERFLOW = 1, 2, 4, 8
-INT32_MAX = (1 << 31) - 1
+INT32_MAX = signals.INT32_MAX
 
 # -fno-wrapv: Python's own CFLAGS (which distutils passes first) contain -fwrapv, which makes
 # signed overflow defined and silently switches UBSan's overflow checks off.
@@ -42,14 +43,14 @@ CFLAGS = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Wconversion", "-Werror", "-fn
 SAN_FLAGS = ["-fsanitize=undefined,address", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer", "-g"]
 
 CDEF = """
-typedef struct { int32_t x, xdot, theta, thetadot; int32_t x_d, xdot_d, xddot_d; int32_t phi; } uprise_law_in_t;
+typedef struct { UPRISE_CLAW_IN_FIELDS } uprise_law_in_t;
 typedef struct { int32_t tau; uint32_t flags; } uprise_law_out_t;
 void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out);
 void uprise_claw_batch(const int32_t *raw, size_t n, int32_t *tau, uint32_t *flags);
 int uprise_claw_has_probe(void);
 int32_t uprise_claw_probe(unsigned fn, int32_t x);
 void uprise_claw_probe_batch(unsigned fn, const int32_t *x, size_t n, int32_t *y);
-"""
+""".replace("UPRISE_CLAW_IN_FIELDS", " ".join(f"int32_t {n};" for n in ORDER))
 
 GLUE = r"""
 #include <stddef.h>
@@ -59,11 +60,10 @@ void uprise_claw_batch(const int32_t *raw, size_t n, int32_t *tau, uint32_t *fla
 {
     size_t i;
     for (i = 0; i < n; i++) {
-        const int32_t *r = raw + 8u * i;
+        const int32_t *r = raw + UPRISE_CLAW_N_IN * i;
         uprise_law_in_t in;
         uprise_law_out_t out;
-        in.x = r[0]; in.xdot = r[1]; in.theta = r[2]; in.thetadot = r[3];
-        in.x_d = r[4]; in.xdot_d = r[5]; in.xddot_d = r[6]; in.phi = r[7];
+        UPRISE_CLAW_FILL_IN
         uprise_law_step(&in, &out);
         tau[i] = out.tau;
         flags[i] = out.flags;
@@ -92,19 +92,13 @@ void uprise_claw_probe_batch(unsigned fn, const int32_t *x, size_t n, int32_t *y
     }
 }
 #endif
-"""
+""".replace("UPRISE_CLAW_N_IN", f"{N_IN}u").replace(
+    "UPRISE_CLAW_FILL_IN", " ".join(f"in.{n} = r[{i}];" for i, n in enumerate(ORDER)))
 
 
 def _need_compiler() -> None:
     if shutil.which("gcc") is None and shutil.which("cc") is None:
         raise UserError("no C compiler found: install Debian package gcc (apt-get install gcc)")
-
-
-def _read_manifest(law_dir: Path) -> dict:
-    try:
-        return json.loads((law_dir / "manifest.json").read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UserError(f"{law_dir}: no manifest.json (run `codegen generate` first)") from None
 
 
 def build_key(law_dir: str | Path, sanitize: bool = False) -> str:
@@ -123,7 +117,7 @@ def build(law_dir: str | Path, sanitize: bool = False) -> Path:
 
     _need_compiler()
     law_dir = Path(law_dir).resolve()
-    man = _read_manifest(law_dir)
+    man = read_manifest(law_dir, what="law folder")
     key = build_key(law_dir, sanitize)
     modname = f"_uprise_claw_{key}" + ("_san" if sanitize else "")
     out = BUILD_DIR / "claw" / (key + ("-san" if sanitize else ""))
@@ -133,7 +127,7 @@ def build(law_dir: str | Path, sanitize: bool = False) -> Path:
     tmp = out.with_name(out.name + f".tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    fixed = man.get("arith") == "fixed"
+    fixed = man.arith == "fixed"
     ffi = cffi.FFI()
     ffi.cdef(CDEF)
     flags = CFLAGS + (SAN_FLAGS if sanitize else [])
@@ -184,14 +178,15 @@ class Law:
         self._mod = mod
         self.ffi, self.lib = mod.ffi, mod.lib
         self.law_dir = law_dir
-        self.manifest = _read_manifest(law_dir)
-        self.arith = self.manifest["arith"]
-        self.qformats: dict[str, int] = dict(self.manifest["qformats"])
+        self.man = read_manifest(law_dir, what="law folder")
+        self.manifest = self.man.data
+        self.arith = self.man.arith
+        self.qformats: dict[str, int] = dict(self.man.qformats)
         self.q = np.array([self.qformats[n] for n in ORDER], dtype=np.int64)
         self.q_tau = self.qformats["tau"]
-        self.tau_limit_raw = int(self.manifest["tau_limit_raw"])
-        self.envelope_raw = dict(self.manifest["envelope_raw"])
-        self.error_bound = self.manifest.get("error_bound_tau")
+        self.tau_limit_raw = self.man.tau_limit_raw
+        self.envelope_raw = dict(self.man.envelope_raw)
+        self.error_bound = self.man.error_bound_tau
         self.has_probe = bool(self.lib.uprise_claw_has_probe())
 
     # -- raw interface ----------------------------------------------------------------
@@ -200,8 +195,8 @@ class Law:
             vals = [int(raw[n]) for n in ORDER]
         else:
             vals = [int(v) for v in raw]
-            if len(vals) != 8:
-                raise UserError(f"step: need 8 raw ints ({', '.join(ORDER)}), got {len(vals)}")
+            if len(vals) != N_IN:
+                raise UserError(f"step: need {N_IN} raw ints ({', '.join(ORDER)}), got {len(vals)}")
         for n, v in zip(ORDER, vals):
             if not -(1 << 31) <= v <= INT32_MAX:
                 raise UserError(f"step: {n} = {v} does not fit int32")
@@ -212,8 +207,8 @@ class Law:
 
     def step_batch(self, raw) -> tuple[np.ndarray, np.ndarray]:
         a = np.ascontiguousarray(raw, dtype=np.int32)
-        if a.ndim != 2 or a.shape[1] != 8:
-            raise UserError(f"step_batch: need an (N, 8) int32 array, got shape {a.shape}")
+        if a.ndim != 2 or a.shape[1] != N_IN:
+            raise UserError(f"step_batch: need an (N, {N_IN}) int32 array, got shape {a.shape}")
         n = a.shape[0]
         tau = np.empty(n, dtype=np.int32)
         flags = np.empty(n, dtype=np.uint32)
@@ -235,7 +230,7 @@ class Law:
     def quantize(self, phys) -> np.ndarray:
         """Physical values -> raw int32 (round half away from zero, saturating).
 
-        phys: a mapping name -> value (scalars or arrays) or an (..., 8) array in ORDER.
+        phys: a mapping name -> value (scalars or arrays) or an (..., N_IN) array in ORDER.
         """
         if isinstance(phys, Mapping):
             arr = np.stack([np.asarray(phys[n], dtype=float) for n in ORDER], axis=-1)
@@ -250,18 +245,11 @@ class Law:
     def dequantize(self, raw) -> np.ndarray:
         return np.asarray(raw, dtype=float) * 2.0 ** -self.q.astype(float)
 
-    def torque(self, x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi) -> float:
+    def torque(self, *phys: float) -> float:
         """Float convenience with the float controller's signature (quantise, step, dequantise)."""
-        raw = self.quantize(np.array([x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi], dtype=float))
+        raw = self.quantize(np.array(phys, dtype=float))
         tau, _ = self.step([int(v) for v in raw])
         return tau * 2.0 ** -self.q_tau
-
-
-def quantize(arr, q) -> np.ndarray:
-    """round(v 2^q) half away from zero, saturated to +-INT32_MAX, as int32."""
-    s = np.asarray(arr, dtype=float) * np.exp2(np.asarray(q, dtype=float))
-    r = np.sign(s) * np.floor(np.abs(s) + 0.5)
-    return np.clip(r, -INT32_MAX, INT32_MAX).astype(np.int32)
 
 
 def generator_hash() -> str:

@@ -39,7 +39,17 @@ def _parser() -> argparse.ArgumentParser:
     common(b)
     b.add_argument("--target", required=True, choices=("host", "stm32"))
     b.add_argument("--board", default=None, help="STM32 board (see codegen/firmware.py), e.g. f405")
+    s = sub.add_parser("signals", help="print the law's signal contract (host/signals.py) with this config's Q formats")
+    s.add_argument("--config", default=None, help="TOML configuration (default: host/config/paper.toml)")
     return ap
+
+
+def _signals(a) -> None:
+    from codegen.numeric import wire_formats
+    from host.config import load_config
+    from host.signals import markdown_table
+
+    print(markdown_table(wire_formats(load_config(a.config))))
 
 
 def _generate(a) -> Path:
@@ -87,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     one_line_warnings("codegen")
     a = _parser().parse_args(argv)
     try:
+        if a.cmd == "signals":
+            _signals(a)
+            return 0
         _check_tools(a)
         law_dir = _generate(a)
         print(f"generated {law_dir}")

@@ -14,14 +14,11 @@ import jinja2
 
 from codegen import numeric
 from codegen.numeric import Design, c_float, c_int
+from host import signals
 from host.errors import UserError
 
 TEMPLATE_DIR = Path(__file__).with_name("templates")
 LAW_FILES = ("uprise_law.h", "uprise_law.c", "uprise_fix.h")
-UNITS = {"x": "m", "x_d": "m", "xdot": "m/s", "xdot_d": "m/s", "xddot_d": "m/s^2", "theta": "rad",
-         "thetadot": "rad/s", "phi": "rad"}
-ENV_FIELD = {"x": "x", "x_d": "x", "xdot": "xdot", "xdot_d": "xdot", "xddot_d": "xddot_d", "theta": "theta",
-             "thetadot": "thetadot", "phi": "phi"}
 ARITHS = ("fixed", "float32")
 
 
@@ -51,8 +48,8 @@ def design(cfg, arith: str = "fixed", rounding: str = "nearest", plan=None) -> D
 def _context(cfg, d: Design) -> dict:
     fixed = d.arith == "fixed"
     e = cfg.envelope
-    wire_rows = [{"name": n, "q": d.qin[n], "unit": UNITS[n], "env": _g(getattr(e, ENV_FIELD[n])),
-                  "raw": str(d.env_raw[n]), "lsb": f"{2.0 ** -d.qin[n]:.3g}"} for n in numeric.WIRE]
+    wire_rows = [{"name": s.name, "q": d.qin[s.name], "unit": s.unit, "env": _g(s.limit(cfg)), "doc": s.doc,
+                  "raw": str(d.env_raw[s.name]), "lsb": f"{2.0 ** -d.qin[s.name]:.3g}"} for s in signals.INPUTS]
     ctype = "int32_t" if fixed else "float"
     pows = []
     for p in d.pows:
@@ -196,7 +193,7 @@ def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> di
         "theta_fall_raw": d.theta_fall_raw,
         "control_hz": cfg.rate.control_hz,
         "timeout_ms": cfg.limits.timeout_ms,      # the firmware's TIMEOUT: the harness must know it
-        "rounding": {"inputs": "half away from zero (codegen.claw.quantize)",
+        "rounding": {"inputs": "half away from zero, saturated to +-INT32_MAX (host.signals.quantize)",
                      "internal": ("to nearest, ties away from zero (exactly odd)" if d.rounding == "symmetric"
                                   else "to nearest, ties up"),
                      "tau": "to nearest, ties away from zero"},
@@ -265,9 +262,10 @@ def generate(cfg, out_dir: str | Path, arith: str = "fixed", proto: bool = True,
 
             schema = proto_mod.load_schema()
             q = d.qformats
-            h = proto_mod.render_c_header(schema, q, tmp)
-            db = proto_mod.render_dbc(schema, q, tmp / "uprise.dbc")
-            extra = {h.name: h.read_text(encoding="utf-8"), db.name: db.read_text(encoding="utf-8")}
+            extra = {"uprise_proto.h": proto_mod.render_c_header_text(schema, q),
+                     "uprise.dbc": proto_mod.render_dbc_text(schema, q)}
+            for name, text in extra.items():
+                _write(tmp / name, text)
         m = manifest(cfg, d, files, extra)
         _write(tmp / "manifest.json", json.dumps(m, indent=2, sort_keys=True) + "\n")
         _commit(tmp, out, [*files, *extra, "manifest.json"], stale=[f for f in LAW_FILES if f not in files])

@@ -29,7 +29,9 @@ import numpy as np
 from codegen import approx
 from codegen.approx import fit_q
 
-WIRE = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
+from host import signals
+
+WIRE = signals.NAMES   # the law inputs in uprise_law_in_t order (host/signals.py)
 
 
 def c_int(v: int) -> str:
@@ -83,18 +85,6 @@ class Stmt:
             return self.doc
         rng = f"[{n.lo:.6g}, {n.hi:.6g}] +-{n.err:.2g} Q{n.q}"
         return f"{self.doc}  {rng}".strip()
-
-
-@dataclass
-class Func:
-    """A generated static helper: its statements and signature."""
-
-    name: str
-    ret: str
-    params: str
-    body: list[Stmt]
-    result: str
-    doc: str
 
 
 def _spow_err(gam: float, m: float, d: float, approx_u: float) -> float:
@@ -433,7 +423,6 @@ class Design:
     x_err_raw: int
     tau_limit_raw: int
     theta_fall_raw: int
-    funcs: list[Func]
     stmts: list[Stmt]
     nodes: list[Node]
     polys: list[approx.PolySpec]
@@ -447,7 +436,6 @@ class Design:
     tau_shift: int
     saturating: list[str]
     err_bound: float                # worst-case |tau_C - tau_exact| (N m), before the clip
-    notes: list[str] = field(default_factory=list)
     rounding: str = "nearest"
     float_n: str = ""
     float_d: str = ""
@@ -470,10 +458,7 @@ class Design:
 def wire_formats(cfg) -> dict[str, int]:
     """Q formats of the wire signals: every value up to twice its envelope bound fits, so
     that a difference of two in-envelope values (xdot - xdot_d) needs no shift."""
-    e = cfg.envelope
-    bounds = {"x": e.x, "x_d": e.x, "xdot": e.xdot, "xdot_d": e.xdot, "xddot_d": e.xddot_d,
-              "theta": e.theta, "thetadot": e.thetadot, "phi": e.phi, "tau": cfg.limits.torque}
-    return {k: min(31, fit_q(2.0 * v)) for k, v in bounds.items()}
+    return {s.name: min(31, fit_q(2.0 * s.limit(cfg))) for s in signals.ALL}
 
 
 def tau_round_err(limit: float, limit_raw: int, q_tau: int) -> float:
@@ -533,11 +518,9 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     wq = wire_formats(cfg)
     qin = {n: wq[n] for n in WIRE}
     q_tau = wq["tau"]
-    env_bound = {"x": env.x, "x_d": env.x, "xdot": env.xdot, "xdot_d": env.xdot, "xddot_d": env.xddot_d,
-                 "theta": env.theta, "thetadot": env.thetadot, "phi": env.phi}
     # The envelope's edges are inside: the raw limit is the edge quantised as the inputs are
-    # (half away from zero, codegen.claw.quantize), and the analysis covers up to that raw value.
-    env_raw = {n: _qraw(env_bound[n], qin[n]) for n in WIRE}
+    # (half away from zero, host.signals.quantize), and the analysis covers up to that raw value.
+    env_raw = {s.name: _qraw(s.limit(cfg), qin[s.name]) for s in signals.INPUTS}
     x_err_raw = _qraw(env.x_err, qin["x"])
     eb = {n: env_raw[n] / 2.0 ** qin[n] for n in WIRE}
     eb["x_err"] = x_err_raw / 2.0 ** qin["x"]
@@ -548,7 +531,6 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     fx = b.fixed
     polys: list[approx.PolySpec] = []
     pows: list[approx.PowSpec] = []
-    funcs: list[Func] = []
     probes: list[tuple[str, str, str, int, int]] = []
 
     # ---- inputs (raw ints; the float variant converts them) -------------------------
@@ -704,7 +686,6 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
         raise ValueError("D = k1 G1 + k2 G2 is not proven away from zero over the envelope")
     negD = D.hi < 0
     recip_spec = None
-    notes: list[str] = []
     limit = cfg.limits.torque
     tau_limit_raw = int(math.floor(limit * 2.0 ** q_tau))
     if fx:
@@ -732,9 +713,9 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     return Design(cfg=cfg, arith=arith, qin=qin, q_tau=q_tau, env_raw=env_raw, x_err_raw=x_err_raw,
                   tau_limit_raw=tau_limit_raw,
                   theta_fall_raw=int(math.floor(env.theta * 2.0 ** qin["theta"])),
-                  funcs=funcs, stmts=b.stmts, nodes=b.nodes, polys=polys, pows=pows, tanh=tanh_spec,
+                  stmts=b.stmts, nodes=b.nodes, polys=polys, pows=pows, tanh=tanh_spec,
                   recip=recip_spec, n_name=n_name, r_name=r_name, q_n=q_n, q_r=q_r, tau_shift=tau_shift,
-                  saturating=b.saturating, err_bound=err_bound, notes=notes, probes=probes,
+                  saturating=b.saturating, err_bound=err_bound, probes=probes,
                   float_n=N.name, float_d=D.name, tau_negate=not negD, rounding=rounding,
                   plan=plan, inputs=inputs, out_nodes=(N, R if fx else D), limit=limit)
 

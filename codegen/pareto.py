@@ -93,7 +93,7 @@ def run(cfg, budgets=BUDGETS, n: int = 200, quick: bool = False, loops: bool = T
     from codegen.bench import states
     from codegen.generate import generate
     from codegen.synth import synthesize
-    from codegen.claw import quantize
+    from host.signals import quantize
 
     search = dict(n_phi=16, n_random=500, refine=3, iters=20) if quick else dict(n_phi=128, n_random=20000, refine=12,
                                                                                   iters=80)

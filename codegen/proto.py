@@ -18,13 +18,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
+from host import signals as law_signals
 from host.errors import UserError
 
 SCHEMA_PATH = Path(__file__).with_name("schema") / "messages.toml"
 TEMPLATE_DIR = Path(__file__).with_name("templates")
 
 #: The Q-format keys of interfaces.md section 3: every one must be in ``qformats``.
-Q_KEYS = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi", "tau")
+Q_KEYS = tuple(s.name for s in law_signals.ALL)   # a signal with q = K carries law signal K (host/signals.py)
 
 #: C type -> (size in bytes, signed, struct code little-endian)
 CTYPES = {

@@ -21,7 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ORDER = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
+from host import signals
+
+ORDER = signals.NAMES   # uprise_law_in_t order
 
 
 @dataclass

@@ -262,7 +262,6 @@ def run_command(args) -> int:
 
 def _run(args, scenario) -> int:
     from hil.codec import Codec
-    from hil.links import LinkError
     from hil.runner import RunOptions, Runner, load_law, plot_run, summary_lines
     from host.controller import make_controller
 
@@ -351,12 +350,7 @@ def _injecting(args, link, codec, law, scenario):
     from hil.inject import InjectingLink
     from hil.links import parse_link
 
-    env = None
-    if args.law:
-        try:
-            env = json.loads((Path(args.law) / "manifest.json").read_text()).get("envelope_raw")
-        except (OSError, ValueError):
-            env = None
+    env = law.manifest.envelope_raw if law.manifest is not None else None
     timeout_ms = law.timeout_ms if law.timeout_ms is not None else scenario.config.limits.timeout_ms
     return InjectingLink(link, args.inject_plan, codec, dt=scenario.config.rate.control_dt,
                          device_timeout=timeout_ms / 1e3, envelope_raw=env,

@@ -1,41 +1,29 @@
 """Python codec of the uprise messages, driven by the same schema as uprise_proto.h and the DBC.
 
-Physical floats -> raw ints with the law's Q formats (round half away from zero, like C
-``lround``, then saturation to the int32 container), and raw ints <-> frames (8 bytes
+Physical floats -> raw ints with the law's Q formats (host.signals.quantize_one: round half
+away from zero, like C ``lround``, saturated to +-INT32_MAX), and raw ints <-> frames (8 bytes
 classic; STATE_FD is one 48-byte CAN FD frame). The
 harness feeds the dequantised values to the float reference so both see the same inputs.
 """
 from __future__ import annotations
 
-import math
 import struct
 from dataclasses import dataclass
 from typing import Iterable, Mapping
 
 from codegen.proto import Message, Schema, check_qformats, load_schema
+from host import signals
 from host.errors import UserError
+from host.signals import quantize_one
 
-#: The law's inputs in uprise_law_in_t order (interfaces.md section 2).
-LAW_INPUTS = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
+#: The law's inputs in uprise_law_in_t order (the signal contract, host/signals.py).
+LAW_INPUTS = signals.NAMES
 #: The four request parts, then COMMIT: the order the harness sends one step.
 REQUEST_MESSAGES = ("STATE_X", "STATE_TH", "REF_X", "REF_A", "COMMIT")
 #: The CAN FD request: one frame carrying the whole step (the four parts + COMMIT).
 REQUEST_MESSAGE_FD = "STATE_FD"
-
-INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
-
-
-def quantise(phys: float, q: int) -> int:
-    """round(phys * 2^q) half away from zero, saturated to int32; NaN is an error."""
-    if math.isnan(phys):
-        raise UserError("cannot quantise NaN")
-    v = phys * (1 << q)
-    if v >= INT32_MAX:
-        return INT32_MAX
-    if v <= INT32_MIN:
-        return INT32_MIN
-    r = math.floor(abs(v) + 0.5)
-    return int(r if v >= 0 else -r)
+#: The law's one quantiser (half away from zero, saturated to +-INT32_MAX).
+quantise = quantize_one
 
 
 @dataclass(frozen=True)

@@ -90,12 +90,11 @@ class EmuDut:
 
 def _control_hz(law: Path, config) -> float:
     """The control rate the image was built for (its manifest), else the configuration's."""
-    import json
+    from codegen.manifest import read_manifest
 
-    try:
-        return float(json.loads((Path(law) / "manifest.json").read_text())["control_hz"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return float(config.rate.control_hz) if config is not None else 1000.0
+    if (Path(law) / "manifest.json").exists():
+        return read_manifest(law, what="law folder").control_hz
+    return float(config.rate.control_hz) if config is not None else 1000.0
 
 
 @contextlib.contextmanager

@@ -10,7 +10,6 @@ hil/cmd_run.py: builds the image from a law folder and yields ``serial:socket://
 from __future__ import annotations
 
 import contextlib
-import json
 import shutil
 import socket
 import subprocess
@@ -163,11 +162,10 @@ QEMU_TIMEOUT_MS = 250.0
 
 
 def _warn_short_timeout(law: Path) -> None:
-    try:
-        timeout = json.loads((Path(law) / "manifest.json").read_text()).get("timeout_ms")
-    except (OSError, ValueError):
-        return
-    if timeout is not None and timeout < QEMU_TIMEOUT_MS:
+    from codegen.manifest import read_manifest
+
+    timeout = read_manifest(law, what="law folder").timeout_ms
+    if timeout < QEMU_TIMEOUT_MS:
         print(f"hil: warning: {law} was built with a {timeout:g} ms TIMEOUT; QEMU's serial link delays requests "
               f"by up to tens of ms, so expect TIMEOUT faults (generate with limits.timeout_ms >= {QEMU_TIMEOUT_MS:g})",
               file=sys.stderr)

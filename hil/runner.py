@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import json
 import math
 import sys
 import time
@@ -22,12 +21,10 @@ from typing import Any
 
 from hil.codec import LAW_INPUTS, Codec, Status
 from hil.links import Link, LinkError
+from codegen.manifest import read_manifest
 from hil.trace import Trace
 from host.errors import UserError
 
-#: Fallback when neither a manifest nor codegen.numeric is available; every side must agree on it.
-DEFAULT_QFORMATS = {"x": 20, "xdot": 22, "theta": 28, "thetadot": 24, "x_d": 20, "xdot_d": 22,
-                    "xddot_d": 22, "phi": 28, "tau": 24}
 DEFAULT_TOLERANCE = 1e-3   # N*m, when the manifest gives no error bound
 MAX_EVENTS = 50            # events kept verbatim in the report (all are counted)
 ABORT_AFTER_SILENT = 20    # consecutive steps without a reply: the device is gone, stop
@@ -58,14 +55,13 @@ class Law:
     claw: Any = None                  # codegen.claw object with .step(raw) -> (tau_raw, flags)
     source: str = "default"
     timeout_ms: float | None = None   # the device's TIMEOUT as built (manifest); None = the scenario's
+    manifest: Any = None              # codegen.manifest.Manifest of the --law folder, if any
 
 
 def default_qformats(cfg) -> tuple[dict[str, int], str]:
-    """The wire formats codegen would pick for ``cfg`` (codegen.numeric.wire_formats)."""
-    try:
-        from codegen.numeric import wire_formats
-    except ImportError:
-        return dict(DEFAULT_QFORMATS), "hil.runner.DEFAULT_QFORMATS"
+    """The wire formats codegen picks for ``cfg`` (the law folder's, when there is none)."""
+    from codegen.numeric import wire_formats
+
     return dict(wire_formats(cfg)), "codegen.numeric.wire_formats(config)"
 
 
@@ -81,30 +77,16 @@ def load_law(law_dir: str | None, want_cffi: str = "auto", cfg=None, also_accept
         if want_cffi == "on":
             raise UserError("--cffi on needs --law DIR (the generated law folder)")
         if cfg is None:
-            return Law(dict(DEFAULT_QFORMATS), source="hil.runner.DEFAULT_QFORMATS"), "no --law DIR given"
+            from host.config import load_config
+
+            cfg = load_config()
         q, src = default_qformats(cfg)
         return Law(q, source=src), "no --law DIR given"
     d = Path(law_dir)
-    mpath = d / "manifest.json"
-    try:
-        manifest = json.loads(mpath.read_text())
-    except FileNotFoundError:
-        raise UserError(f"--law {law_dir}: no manifest.json (run codegen generate first)") from None
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{mpath}: not valid JSON ({exc})") from None
-    q = manifest.get("qformats")
-    if not isinstance(q, dict):
-        raise UserError(f"{mpath}: no 'qformats' dict")
-    have = manifest.get("config_sha256")
-    if cfg is not None and have is not None and have not in (cfg.digest(), *also_accept):
-        raise UserError(f"--law {law_dir}: generated from configuration {str(have)[:16]}..., but the scenario runs "
-                        f"{cfg.digest()[:16]}... ({getattr(cfg, 'source', '') or 'built-in'}); regenerate the law "
-                        f"from that configuration (codegen generate --config ...)")
+    man = read_manifest(d, cfg, also_accept)
     # codegen's proven worst case of |tau_C - tau_float64| over the envelope (docs/fixed-point.md)
-    bound = manifest.get("error_bound_tau")
-    law = Law(qformats={k: int(v) for k, v in q.items()},
-              tolerance=float(bound) if bound is not None else None, source=str(mpath),
-              timeout_ms=manifest.get("timeout_ms"))
+    law = Law(qformats=dict(man.qformats), tolerance=man.error_bound_tau, source=str(man.path),
+              timeout_ms=man.timeout_ms, manifest=man)
     reason = ""
     if want_cffi == "off":
         reason = "disabled by --cffi off"

@@ -206,7 +206,8 @@ def test_quantise_rounds_and_saturates():
     assert quantise(-0.5 / 2**20, 20) == -1
     assert quantise(0.49 / 2**20, 20) == 0
     assert quantise(1e9, 20) == 2**31 - 1
-    assert quantise(-1e9, 20) == -2**31
+    assert quantise(-1e9, 20) == -(2**31 - 1)   # INT32_MIN is the law's 'no value', never a number's image
+    assert quantise(float('-inf'), 3) == -(2**31 - 1)
     assert quantise(float("inf"), 3) == 2**31 - 1
     with pytest.raises(UserError):
         quantise(float("nan"), 3)

@@ -49,15 +49,16 @@ double eng_now(void)
     return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
 
-/* hil.codec.quantise: round half away from zero, saturate to int32 (NaN never gets here). */
+/* host.signals.quantize_one: round half away from zero, saturate to +-INT32_MAX (INT32_MIN
+ * is the law's "no value", never the image of a number; NaN never gets here). */
 int32_t eng_quantise(double phys, int32_t q)
 {
     double v = phys * (double)(1LL << q);
     if (v >= 2147483647.0) {
         return INT32_MAX;
     }
-    if (v <= -2147483648.0) {
-        return INT32_MIN;
+    if (v <= -2147483647.0) {
+        return -INT32_MAX;
     }
     double a = floor(fabs(v) + 0.5);
     return (int32_t)(v >= 0 ? a : -a);

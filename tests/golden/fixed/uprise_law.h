@@ -66,11 +66,17 @@ extern "C" {
 #define UPRISE_THETA_FALL 536870912   /* envelope.theta = 1 rad, Q29 */
 #define UPRISE_TAU_LIMIT 805306368   /* limits.torque = 12 N m, Q26 */
 
+/* Fields in the order of the signal contract (host/signals.py), each raw int in its Q format. */
 typedef struct {
-    int32_t x, xdot, theta, thetadot;      /* plant state (measured) */
-    int32_t x_d, xdot_d, xddot_d;          /* reference */
-    int32_t phi;                           /* slope under the robot, rad */
-} uprise_law_in_t;                         /* each raw int in its Q format: UPRISE_Q_<NAME> fraction bits */
+    int32_t x;                             /* m, Q20: wheel position along the slope */
+    int32_t xdot;                          /* m/s, Q27: wheel velocity */
+    int32_t theta;                         /* rad, Q29: measured body tilt from the true vertical (with sensor noise) */
+    int32_t thetadot;                      /* rad/s, Q26: body tilt rate */
+    int32_t x_d;                           /* m, Q20: position set-point */
+    int32_t xdot_d;                        /* m/s, Q27: velocity set-point */
+    int32_t xddot_d;                       /* m/s^2, Q27: acceleration set-point */
+    int32_t phi;                           /* rad, Q31: slope angle under the robot, positive uphill */
+} uprise_law_in_t;
 
 typedef struct {
     int32_t  tau;                          /* N*m, UPRISE_Q_TAU fraction bits, saturated to the limit */
