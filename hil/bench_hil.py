@@ -1,11 +1,11 @@
 """Closed-loop lockstep steps/s (and latency) of the whole harness over a given link.
 
     python3 -m hil.bench_hil --link virtual:bench            # responder thread on the same bus
-    python3 -m hil.vcan -- python3 -m hil.bench_hil --link socketcan:vcan0
+    python3 -m hil.uml -- python3 -m hil.bench_hil --link socketcan:vcan0
     python3 -m hil.bench_hil --link serial:socket://127.0.0.1:4444 --no-responder   # a real device
     python3 -m hil.bench_hil --link reference                # in-process: harness cost only
-    python3 -m hil.vcan -- python3 -m hil.bench_hil --link socketcan:vcan0 --dut host [--fd]
-    python3 -m hil.vcan -- python3 -m hil.bench_hil --table  # ping-pong vs classic vs FD (docs/hil-bench.md)
+    python3 -m hil.uml -- python3 -m hil.bench_hil --link socketcan:vcan0 --dut host [--fd]
+    python3 -m hil.uml -- python3 -m hil.bench_hil --table  # ping-pong vs classic vs FD (docs/hil-bench.md)
 
 ``--dut host`` runs the real firmware (the host port, built from a freshly generated law)
 instead of the responder thread, with the bit-exact cffi check on; ``--fd`` sends one

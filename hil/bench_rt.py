@@ -35,7 +35,7 @@ def _scenario(rate: int | None, seconds: float):
 def run_row(rate: int | None, seconds: float, realtime: bool, tmp: Path) -> dict:
     from codegen.generate import generate
     from hil import dut_host
-    from hil.cmd_run import _cpus
+    from hil.commands.run import _cpus
     from hil.links import parse_link
     from hil.runner import RunOptions, Runner, load_law
 

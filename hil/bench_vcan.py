@@ -4,7 +4,7 @@ An echo side answers every PING frame (id 0x100) with a PONG (id 0x101) carrying
 payload; the pinger sends one frame at a time and times each round trip. The echo runs in
 a second thread or a second process (``--mode``). Run it where vcan0 exists, e.g.::
 
-    python3 -m hil.vcan -- python3 -m hil.bench_vcan
+    python3 -m hil.uml -- python3 -m hil.bench_vcan
 """
 from __future__ import annotations
 
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if not os.path.exists(f"/sys/class/net/{args.channel}"):
         print(f"bench_vcan: error: no interface {args.channel} here "
-              "(run it under: python3 -m hil.vcan -- python3 -m hil.bench_vcan)", file=sys.stderr)
+              "(run it under: python3 -m hil.uml -- python3 -m hil.bench_vcan)", file=sys.stderr)
         return 2
     where = os.environ.get("UPRISE_VCAN_GUEST", "native")
     modes = ("thread", "process") if args.mode == "both" else (args.mode,)

@@ -10,9 +10,9 @@ import importlib
 import sys
 
 SUBCOMMANDS = [
-    "hil.cmd_sim",    # hil sim: the float reference alone
-    "hil.cmd_run",    # hil run: closed loop against a device under test
-    "hil.vcan",       # hil vcan-run: a command with a working SocketCAN vcan0
+    "hil.commands.sim",       # hil sim: the float reference alone
+    "hil.commands.run",       # hil run: closed loop against a device under test
+    "hil.commands.vcan_run",  # hil vcan-run: a command with a working SocketCAN vcan0
 ]
 
 
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     except Exception as exc:  # noqa: BLE001 -- every user error becomes one line
         from host.errors import UserError
-        from hil.vcan import VcanError
+        from hil.uml import VcanError
 
         if isinstance(exc, (UserError, CliError, VcanError)):
             print(f"hil: error: {exc}", file=sys.stderr)

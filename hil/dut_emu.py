@@ -7,7 +7,7 @@ or "serial:pty") or bxCAN to a python-can bus ("socketcan:vcan0", "virtual:NAME"
 ``profile()`` gives the per-step cycle figures, the stack high-water mark and what went
 wrong (resets, faults, driver errors); ``stop()`` ends the thread and re-raises an
 emulator error (an unmodelled register, a driver breaking a rule of the manual) as a
-one-line UserError. ``launch()`` is the context manager hil/cmd_run.py uses.
+one-line UserError. ``launch()`` is the context manager hil/commands/run.py uses.
 """
 from __future__ import annotations
 

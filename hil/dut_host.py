@@ -6,7 +6,7 @@ suffix, ``"socketcan:vcan0,fd"``, or ``fd=True`` starts it with ``--fd``: CAN FD
 one STATE_FD per step) and returns what the harness needs: ``{"pty": "/dev/pts/N"}`` or
 ``{"can": "vcan0", "fd": bool}``, plus the link spec for hil.links.parse_link under
 ``"spec"`` (with ``,fd`` when FD, so the harness opens an FD socket too). ``launch()`` is the context manager
-hil/cmd_run.py uses: it builds the host port from a law folder and yields the spec.
+hil/commands/run.py uses: it builds the host port from a law folder and yields the spec.
 """
 from __future__ import annotations
 

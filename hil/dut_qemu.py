@@ -5,7 +5,7 @@ as its own segment: without TCP_NODELAY on both ends a round trip costs ~45 ms).
 ``QemuDut(elf, board).start()`` boots the image, ``connect()`` returns a pyserial
 ``socket://`` port with TCP_NODELAY set and waits for the firmware's periodic STATUS (the
 start-up sync), ``stop()`` kills QEMU. ``launch()`` is the context manager for
-hil/cmd_run.py: builds the image from a law folder and yields ``serial:socket://...``.
+hil/commands/run.py: builds the image from a law folder and yields ``serial:socket://...``.
 """
 from __future__ import annotations
 

@@ -189,7 +189,7 @@ def test_generate_failure_leaves_previous_output_untouched(tmp_path, monkeypatch
     def boom(*a, **k):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(proto, "render_dbc", boom)     # fails after the law files were rendered
+    monkeypatch.setattr(proto, "render_dbc_text", boom)     # fails after the law files were rendered
     with pytest.raises(UserError, match=r"output folder .*law: cannot write \(No space left on device\)"):
         generate(other, out)
     assert _snapshot(out) == good                      # not one byte changed, no new file
@@ -206,7 +206,7 @@ def test_generate_failure_into_a_new_folder_creates_nothing(tmp_path, monkeypatc
     from codegen import proto
     from codegen.generate import generate
 
-    monkeypatch.setattr(proto, "render_c_header", lambda *a, **k: (_ for _ in ()).throw(ValueError("bad Q")))
+    monkeypatch.setattr(proto, "render_c_header_text", lambda *a, **k: (_ for _ in ()).throw(ValueError("bad Q")))
     with pytest.raises(UserError, match=r"generation failed .*bad Q \(nothing written"):
         generate(load_config(), tmp_path / "new")
     assert list(tmp_path.iterdir()) == []

@@ -330,7 +330,7 @@ def _has_vcan0() -> bool:
 def test_acceptance_command_over_vcan0(board, law_dir, tmp_path):
     """`hil run paper-stabilize --dut emu --board B --link socketcan:vcan0 --json F`."""
     if not _has_vcan0():
-        pytest.skip("no vcan0 here: run inside `python3 -m hil.vcan -- pytest -m vcan` (./run test does)")
+        pytest.skip("no vcan0 here: run inside `python3 -m hil.uml -- pytest -m vcan` (./run test does)")
     js = tmp_path / "rep.json"
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", SCENARIO, "--dut", "emu", "--board", board,
                         "--link", "socketcan:vcan0", "--law", str(law_dir), "--timeout-ms", "10000",

@@ -79,7 +79,7 @@ def test_host_firmware_over_pty(scenario, law_dir):
 @pytest.mark.parametrize("scenario", ["paper-stabilize", "paper-terrain"])
 def test_host_firmware_over_vcan0(scenario, law_dir):
     if not _has_vcan0():
-        pytest.skip("no vcan0 here: run inside `python3 -m hil.vcan -- pytest -m vcan` (./run test does)")
+        pytest.skip("no vcan0 here: run inside `python3 -m hil.uml -- pytest -m vcan` (./run test does)")
     rep, tr = run_closed_loop(scenario, dut_host.launch, "socketcan:vcan0", law_dir)
     assert_all_checks(rep, load_scenario(scenario).n_steps)
     assert_tracks_reference(scenario, tr)
@@ -91,7 +91,7 @@ def test_host_firmware_over_vcan0(scenario, law_dir):
 def test_host_firmware_over_vcan0_can_fd(scenario, law_dir):
     """The same closed loop with CAN FD: one 48-byte STATE_FD frame per step, TORQUE back."""
     if not _has_vcan0():
-        pytest.skip("no vcan0 here: run inside `python3 -m hil.vcan -- pytest -m vcan` (./run test does)")
+        pytest.skip("no vcan0 here: run inside `python3 -m hil.uml -- pytest -m vcan` (./run test does)")
     rep, tr = run_closed_loop(scenario, dut_host.launch, "socketcan:vcan0,fd", law_dir)
     n = load_scenario(scenario).n_steps
     assert_all_checks(rep, n)
@@ -106,7 +106,7 @@ def test_hil_run_cli_can_fd_with_readable_log(law_dir, tmp_path):
     """`hil run --dut host --link socketcan:vcan0 --fd --log run.log`: passes, and the log is
     candump -L with FD frames (`128##...`) that python-can and cantools read back."""
     if not _has_vcan0():
-        pytest.skip("no vcan0 here: run inside `python3 -m hil.vcan -- pytest -m vcan` (./run test does)")
+        pytest.skip("no vcan0 here: run inside `python3 -m hil.uml -- pytest -m vcan` (./run test does)")
     import json
 
     import can

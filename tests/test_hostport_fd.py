@@ -3,7 +3,7 @@ step; a bad STATE_FD (length, reserved byte, cmd) is a BAD_FRAME and gets no TOR
 STATE_FD between classic parts discards them (counted as one bad frame); classic steps still
 work on the same FD socket; without --fd the host port does not take STATE_FD at all.
 
-Needs a real SocketCAN vcan0: run inside `python3 -m hil.vcan -- python3 -m pytest -m vcan`.
+Needs a real SocketCAN vcan0: run inside `python3 -m hil.uml -- python3 -m pytest -m vcan`.
 """
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def _bus():
         return can.Bus(interface="socketcan", channel="vcan0", fd=True, receive_own_messages=False,
                        can_filters=[{"can_id": ID_TORQUE, "can_mask": 0x7FF}, {"can_id": ID_STATUS, "can_mask": 0x7FF}])
     except Exception as exc:  # noqa: BLE001 -- any failure means: no vcan0 here
-        pytest.skip(f"no vcan0 here ({exc}); run: python3 -m hil.vcan -- python3 -m pytest -m vcan")
+        pytest.skip(f"no vcan0 here ({exc}); run: python3 -m hil.uml -- python3 -m pytest -m vcan")
 
 
 class Dut:

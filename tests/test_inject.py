@@ -197,7 +197,7 @@ def _has_vcan0() -> bool:
 ], ids=["classic", "fd"])
 def test_inject_over_vcan0(tmp_path, law_dir, link, spec):
     if not _has_vcan0():
-        pytest.skip("no vcan0 here: run inside `python3 -m hil.vcan -- pytest -m vcan` (./run test does)")
+        pytest.skip("no vcan0 here: run inside `python3 -m hil.uml -- pytest -m vcan` (./run test does)")
     js = tmp_path / "r.json"
     r, rep = hil_run("paper-stabilize", "--dut", "host", "--link", link, "--law", str(law_dir), "--steps", "2000",
                      "--inject", spec, json_path=js)

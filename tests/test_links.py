@@ -204,7 +204,7 @@ def test_socketcan_vcan0_round_trip():
     try:
         a = parse_link("socketcan:vcan0")
     except LinkError as exc:
-        pytest.skip(f"no vcan0 here ({exc}); run via python3 -m hil.vcan -- pytest -m vcan")
+        pytest.skip(f"no vcan0 here ({exc}); run via python3 -m hil.uml -- pytest -m vcan")
     with a, parse_link("socketcan:vcan0") as b:
         a.send_frames(FRAMES)
         assert [b.recv(1.0) for _ in FRAMES] == FRAMES

@@ -13,7 +13,7 @@ import uuid
 
 import pytest
 
-from hil import cmd_run
+from hil.commands import run as cmd_run
 import numpy as np
 
 from hil.codec import LAW_INPUTS, Codec
@@ -263,14 +263,14 @@ def test_unknown_scenario_is_a_user_error(capsys):
 
 @pytest.mark.vcan
 def test_closed_loop_over_socketcan_vcan0(tmp_path):
-    """The same harness over a real SocketCAN socket pair (run inside `python3 -m hil.vcan`)."""
+    """The same harness over a real SocketCAN socket pair (run inside `python3 -m hil.uml`)."""
     from hil.bench_hil import bench
     from host.errors import UserError
 
     try:
         parse_link("socketcan:vcan0").close()
     except UserError as exc:
-        pytest.skip(f"no vcan0 here ({exc}); run: python3 -m hil.vcan -- python3 -m pytest -m vcan")
+        pytest.skip(f"no vcan0 here ({exc}); run: python3 -m hil.uml -- python3 -m pytest -m vcan")
     rep = bench("socketcan:vcan0", steps=300)
     assert rep["pass"], rep["failures"]
     assert rep["replies"] == 300

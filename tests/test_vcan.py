@@ -1,4 +1,4 @@
-"""hil.vcan: a real vcan0 (natively or in a UML guest) and its command line.
+"""hil.uml and hil vcan-run: a real vcan0 (natively or in a UML guest) and its command line.
 
 The guest tests boot the guest (about 1 s each here) unless the running kernel already has
 vcan0, in which case they run natively. They are *not* marked ``vcan``: they drive the
@@ -18,7 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from hil import vcan
+from hil import uml as vcan
+from hil.commands import vcan_run
 
 REPO = Path(__file__).resolve().parents[1]
 TRICKY = "a b 'c' \"d\" $HOME `x`\nline2"
@@ -113,13 +114,13 @@ def test_missing_command_and_timeout():
 
 @pytest.mark.parametrize("argv", [[], ["--"], ["--cwd", str(REPO)], ["-v", "--"]])
 def test_no_command_is_a_one_line_error(argv, capsys):
-    assert vcan.main(argv) == 2
+    assert vcan_run.main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no command given" in err
 
 
 def test_module_entry_point_without_command():
-    proc = subprocess.run([sys.executable, "-m", "hil.vcan"], cwd=REPO, capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "hil.uml"], cwd=REPO, capture_output=True,
                           text=True, timeout=30)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
@@ -127,14 +128,14 @@ def test_module_entry_point_without_command():
 
 
 def test_bad_cwd_is_a_one_line_error(tmp_path, capsys):
-    assert vcan.main(["--cwd", str(tmp_path / "missing"), "--", "true"]) == 2
+    assert vcan_run.main(["--cwd", str(tmp_path / "missing"), "--", "true"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not a directory" in err
 
 
 def test_subcommand_registration_raises_user_error():
     parser = argparse.ArgumentParser(prog="hil")
-    vcan.add_parser(parser.add_subparsers(dest="command", required=True))
+    vcan_run.add_parser(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["vcan-run", "--"])
     with pytest.raises(vcan.VcanError, match="no command given"):
         args.func(args)
@@ -248,7 +249,7 @@ def test_sigterm_stops_the_guest(tmp_path):
     if vcan.native_vcan(create=False):
         pytest.skip("vcan0 is native here: no guest to stop")
     env = dict(os.environ, UPRISE_VCAN_SHARED=str(tmp_path))
-    proc = subprocess.Popen([sys.executable, "-m", "hil.vcan", "--", "sleep", "30"], cwd=REPO,
+    proc = subprocess.Popen([sys.executable, "-m", "hil.uml", "--", "sleep", "30"], cwd=REPO,
                             env=env, stderr=subprocess.PIPE)
 
     def guests() -> list[int]:
@@ -279,6 +280,6 @@ def test_sigterm_stops_the_guest(tmp_path):
 def test_bad_guest_options_are_one_line_errors(opts, message, capsys):
     if vcan.native_vcan(create=False):
         pytest.skip("vcan0 is native here: guest options are not checked")
-    assert vcan.main(opts + ["--mode", "uml", "--", "true"]) == 2
+    assert vcan_run.main(opts + ["--mode", "uml", "--", "true"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err

@@ -67,7 +67,7 @@ DEFECTS = [
            "timeout_ticks=int(math.ceil(cfg.limits.timeout_ms * 1e-2 * cfg.rate.control_hz - 1e-9)),",
            ("tests/test_exact.py::test_generated_timeout_ticks_follow_the_configuration",),
            "the generator writes a TIMEOUT ten times too long"),
-    Defect("tolerance-10x", "hil/cmd_run.py",
+    Defect("tolerance-10x", "hil/commands/run.py",
            "tol, tsrc = law.tolerance, law.source", "tol, tsrc = 10 * law.tolerance, law.source",
            ("tests/test_exact.py::test_harness_tolerance_is_the_manifest_bound",),
            "harness tolerance ten times the proven bound (issue 11: passed every test)"),

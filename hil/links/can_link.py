@@ -65,7 +65,7 @@ def _why(exc: BaseException, channel: str) -> str:
     code = getattr(exc, "errno", None) or getattr(exc, "error_code", None)
     if code == errno.ENODEV:
         return (f"no such interface {channel!r} (create it: ip link add dev {channel} type vcan; "
-                f"ip link set up {channel}; or run inside `python3 -m hil.vcan -- CMD`)")
+                f"ip link set up {channel}; or run inside `python3 -m hil.uml -- CMD`)")
     if code == errno.EAFNOSUPPORT:
-        return "this kernel has no SocketCAN (run inside `python3 -m hil.vcan -- CMD`)"
+        return "this kernel has no SocketCAN (run inside `python3 -m hil.uml -- CMD`)"
     return str(exc).splitlines()[0] if str(exc) else type(exc).__name__

@@ -1,12 +1,12 @@
 #!/bin/busybox sh
-# PID 1 of the UML guest started by hil/vcan.py.
+# PID 1 of the UML guest started by hil/uml/__init__.py.
 #
 # The guest's root is the host's root over hostfs, read-only. This script loads the CAN
 # modules, raises vcan0, builds an overlay root (host root read-only below, tmpfs above) so
 # the command can write anywhere without touching the host, mounts the host folders that
 # must receive results writable through hostfs, runs $RUN/cmd.sh chrooted with exactly the
 # environment cmd.sh sets, leaves its exit status in $RUN/status and powers off.
-# It is copied into the per-run folder $RUN, which hil/vcan.py fills with config.sh
+# It is copied into the per-run folder $RUN, which hil/uml/__init__.py fills with config.sh
 # (BB, IP, RMEM), modules.txt and rw_dirs.txt (one path a line) and cmd.sh.
 RUN=${0%/*}
 PATH=/usr/sbin:/usr/bin:/sbin:/bin

@@ -23,7 +23,7 @@ import math
 import sys
 from pathlib import Path
 
-from hil.cmd_sim import _writable, plot_dir
+from hil.commands.sim import _writable, plot_dir
 from host.errors import UserError
 
 DUTS = ("host", "qemu", "emu", "board", "reference")
@@ -359,7 +359,7 @@ def _injecting(args, link, codec, law, scenario):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`hil run ARGS` from Python (tests) or `python3 -m hil.cmd_run ARGS`."""
+    """`hil run ARGS` from Python (tests) or `python3 -m hil.commands.run ARGS`."""
     from hil.cli import main as hil_main
 
     return hil_main(["run", *(sys.argv[1:] if argv is None else argv)])

@@ -1,0 +1,6 @@
+"""``python3 -m hil ...`` is the ``hil`` command."""
+import sys
+
+from hil.cli import main
+
+sys.exit(main())
