@@ -2,6 +2,7 @@
 
     python3 -m hil.bench_rt                     # lockstep + real time at 1, 2 and 5 kHz, 60 s each
     python3 -m hil.bench_rt --seconds 10 --rates 1000 --json out.json
+    python3 -m hil.bench_rt --kworkers on      # only with the kernel's kworkers at SCHED_FIFO
 
 For each row: steps/s (lockstep), reply latency p50/p99/max, late replies (over one
 period), missed periods (by the loop, and waiting for late replies), and the machine's load
@@ -32,7 +33,7 @@ def _scenario(rate: int | None, seconds: float):
     return dataclasses.replace(sc, config=cfg, duration=seconds)
 
 
-def run_row(rate: int | None, seconds: float, realtime: bool, tmp: Path) -> dict:
+def run_row(rate: int | None, seconds: float, realtime: bool, tmp: Path, kworkers: bool = False) -> dict:
     from codegen.generate import generate
     from hil import dut_host
     from hil.commands.run import _cpus
@@ -44,7 +45,7 @@ def run_row(rate: int | None, seconds: float, realtime: bool, tmp: Path) -> dict
     law, _ = load_law(str(law_dir), "on", sc.config)
     dev_cpu, loop_cpu = _cpus()
     opts = RunOptions(realtime=realtime, reply_timeout=0.25 if realtime else 1.0, tolerance=law.tolerance,
-                      progress=False, rt_cpu=loop_cpu)
+                      progress=False, rt_cpu=loop_cpu, rt_kworkers=kworkers)
     load0 = os.getloadavg()[0]
     with dut_host.launch(link="pty", law_dir=law_dir, config=sc.config,
                          rt=(opts.rt_priority, dev_cpu) if realtime else None) as spec:
@@ -53,7 +54,7 @@ def run_row(rate: int | None, seconds: float, realtime: bool, tmp: Path) -> dict
     lat = rep["latency_ms"]
     n = rep["steps"]
     missed = rep["missed_periods"]
-    return {"mode": "realtime" if realtime else "lockstep", "hz": sc.config.rate.control_hz, "steps": n,
+    return {"mode": "realtime" if realtime else "lockstep", "kworkers": "FIFO" if kworkers else "-", "hz": sc.config.rate.control_hz, "steps": n,
             "steps_per_s": rep["steps_per_s"], "p50_ms": lat["p50"], "p99_ms": lat["p99"], "max_ms": lat["max"],
             "late": rep["late_replies"], "missed_loop": missed["loop"], "missed_device": missed["device"],
             "missed_pct": round(100.0 * (missed["loop"] + missed["device"]) / max(n, 1), 4),
@@ -66,6 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per real-time row (default 60)")
     p.add_argument("--lockstep-seconds", type=float, default=60.0, help="simulated seconds of the lockstep row")
     p.add_argument("--rates", default="1000,2000,5000", help="real-time control rates, Hz (default 1000,2000,5000)")
+    p.add_argument("--kworkers", choices=("off", "on", "both"), default="both",
+                   help="kernel kworkers at SCHED_FIFO during the rows (hil run --rt-kworkers): off, on, or "
+                        "every row twice, off then on (default)")
     p.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     a = p.parse_args(argv)
     try:
@@ -73,18 +77,19 @@ def main(argv: list[str] | None = None) -> int:
         if not rates or any(r <= 0 for r in rates) or not (a.seconds > 0 and a.lockstep_seconds > 0):
             raise ValueError
     except ValueError:
-        print(f"bench_rt: error: --rates must be positive integers and durations positive", file=sys.stderr)
+        print("bench_rt: error: --rates must be positive integers and durations positive", file=sys.stderr)
         return 2
     rows = []
     try:
         with tempfile.TemporaryDirectory(prefix="uprise-bench-rt-") as tmp:
-            rows.append(run_row(None, a.lockstep_seconds, False, Path(tmp)))
-            for hz in rates:
-                rows.append(run_row(hz, a.seconds, True, Path(tmp)))
+            for kw in {"off": (False,), "on": (True,), "both": (False, True)}[a.kworkers]:
+                rows.append(run_row(None, a.lockstep_seconds, False, Path(tmp), kw))
+                for hz in rates:
+                    rows.append(run_row(hz, a.seconds, True, Path(tmp), kw))
     except UserError as exc:
         print(f"bench_rt: error: {exc}", file=sys.stderr)
         return 2
-    cols = ["mode", "hz", "steps", "steps_per_s", "p50_ms", "p99_ms", "max_ms", "late", "missed_loop",
+    cols = ["mode", "kworkers", "hz", "steps", "steps_per_s", "p50_ms", "p99_ms", "max_ms", "late", "missed_loop",
             "missed_device", "missed_pct", "rt", "load_before", "load_after"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))

@@ -45,6 +45,7 @@ class RunOptions:
     engine: str = "auto"              # compiled engine: auto (when the link has an fd) | on | off
     rt_priority: int = 50             # real time with the engine: SCHED_FIFO priority (0: none)
     rt_cpu: int | None = None         # real time with the engine: pin the loop to this CPU
+    rt_kworkers: bool = False         # raise the kernel's kworkers (pty hand-off) to FIFO for the run
 
 
 @dataclass
@@ -226,8 +227,10 @@ class Runner:
         rt = contextlib.nullcontext()
         if self.opt.realtime and self.opt.rt_priority > 0:
             rt = engine.Realtime(mod.lib, self.opt.rt_priority, self.opt.rt_cpu)
-        with rt as got:
-            self.rt_granted = list(getattr(got, "granted", []))
+        from hil.engine.kworkers import KworkerBoost
+
+        with KworkerBoost(enabled=self.opt.rt_kworkers) as kw, rt as got:
+            self.rt_granted = list(getattr(got, "granted", [])) + ([kw.describe()] if kw.changed else [])
             r = engine.run_engine(mod, tr, self.link, ep, self.scenario, self.law.qformats,
                               realtime=self.opt.realtime, reply_timeout=self.opt.reply_timeout,
                               deadline=self.deadline, abort_after_silent=ABORT_AFTER_SILENT,

@@ -65,6 +65,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rt-priority", type=int, default=50,
                    help="with --realtime: SCHED_FIFO priority of the loop and of a started device (0: none; "
                         "refused without CAP_SYS_NICE: a warning, the run goes on)")
+    p.add_argument("--rt-kworkers", action="store_true",
+                   help="raise the kernel's workqueue threads (which carry every pty byte) to SCHED_FIFO 40 for "
+                        "the run, below the loop and the device; restored afterwards (needs CAP_SYS_NICE; "
+                        "docs/hil.md, 'Real time over a pty')")
     p.add_argument("--steps", type=int, help="run only the first N steps")
     p.add_argument("--json", metavar="FILE", help="write the report as JSON")
     p.add_argument("--log", metavar="FILE", help="log all traffic (.log = candump -L, .asc, .blf, .csv)")
@@ -289,7 +293,8 @@ def _run(args, scenario) -> int:
                       deadline=_deadline(args, scenario.config),
                       tolerance=tol, tolerance_source=tsrc, check_cffi=law.claw is not None,
                       cffi_reason=reason, progress=args.progress,
-                      engine=args.engine, rt_priority=args.rt_priority, rt_cpu=_cpus()[1])
+                      engine=args.engine, rt_priority=args.rt_priority, rt_cpu=_cpus()[1],
+                      rt_kworkers=args.rt_kworkers)
     if args.law is None and args.dut != "reference":
         print(f"hil run: no --law given: Q formats from {law.source}; the device must use the same",
               file=sys.stderr)
