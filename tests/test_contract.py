@@ -172,3 +172,8 @@ def test_variant_schema_flows_to_header_dbc_and_codec(tmp_path):
     path.write_text(src + VARIANT.replace('q = "theta"', 'q = "gamma"'))
     with pytest.raises(UserError, match="q must be one of"):
         proto.load_schema(path)
+
+
+def test_docs_table_is_the_contract():
+    """docs/interfaces.md section 2 shows the table as host/signals.py renders it."""
+    assert signals.markdown_table() in (ROOT / "docs" / "interfaces.md").read_text()
