@@ -34,7 +34,8 @@ from host.errors import UserError
 from host.signals import quantize  # noqa: F401 -- re-exported: the law's quantiser
 ORDER = signals.NAMES
 N_IN = len(ORDER)
-FLAG_SATURATED, FLAG_ENVELOPE, FLAG_REJECTED, FLAG_OVERFLOW = 1, 2, 4, 8
+FLAG_SATURATED, FLAG_ENVELOPE, FLAG_REJECTED, FLAG_OVERFLOW = (signals.FLAG[n] for n in (
+    "SATURATED", "ENVELOPE", "REJECTED", "OVERFLOW"))
 INT32_MAX = signals.INT32_MAX
 
 # -fno-wrapv: Python's own CFLAGS (which distutils passes first) contain -fwrapv, which makes

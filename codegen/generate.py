@@ -116,6 +116,7 @@ def _context(cfg, d: Design) -> dict:
     sat_list = ", ".join(d.saturating)
     return dict(
         arith=d.arith, fixed=fixed, source=Path(cfg.source).name if cfg.source else "<built-in>",
+        flags=[{"name": n, "bit": b.bit_length() - 1, "doc": doc} for n, (b, doc) in signals.FLAGS.items()],
         digest=cfg.digest(), wire_rows=wire_rows, x_err=_g(e.x_err), x_err_raw=d.x_err_raw, q_tau=d.q_tau,
         limit=_g(cfg.limits.torque), limit_raw=d.tau_limit_raw, n_sat=len(d.saturating), sat_list=sat_list,
         err_bound=(f"{d.proof_bound:.2e}" if fixed else "(float32: measured, see manifest.json)"),

@@ -54,6 +54,13 @@ class Codec:
                          for m in self.schema.messages}
         self.ids = {m.name: m.id for m in self.schema.messages}
 
+    def fault(self, name: str) -> int:
+        """The code of fault ``name`` (the schema's enum.fault)."""
+        try:
+            return self.schema.enums["fault"][name]
+        except KeyError:
+            raise UserError(f"unknown fault {name!r}") from None
+
     # -- scaling ------------------------------------------------------------------
     def quantise(self, key: str, phys: float) -> int:
         try:

@@ -18,9 +18,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from codegen.firmware import BOARDS
 from host.errors import UserError
 
-MACHINES = {"f405": "netduinoplus2", "f100": "stm32vldiscovery"}
+#: QEMU machine per board, from the one board table (codegen/firmware.py BOARDS).
+MACHINES = {name: b.qemu_machine for name, b in BOARDS.items() if b.qemu_machine}
 SYNC_TIMEOUT_S = 5.0
 
 

@@ -51,6 +51,15 @@ INPUTS: tuple[Signal, ...] = (
 )
 OUTPUT = Signal("tau", "N*m", "limits.torque", "wheel torque command, saturated to the limit")
 
+#: The law's output flags (uprise_law_out_t.flags, UPRISE_FLAG_<NAME>): bit value, meaning.
+FLAGS: dict[str, tuple[int, str]] = {
+    "SATURATED": (1 << 0, "torque clipped to the configured limit"),
+    "ENVELOPE": (1 << 1, "an input is outside the declared envelope: tau = 0"),
+    "REJECTED": (1 << 2, "an input is INT32_MIN, the wire's \"no value\": tau = 0"),
+    "OVERFLOW": (1 << 3, "an internal saturating operation clipped"),
+}
+FLAG = {name: bit for name, (bit, _doc) in FLAGS.items()}
+
 NAMES: tuple[str, ...] = tuple(s.name for s in INPUTS)       # uprise_law_in_t order
 ALL: tuple[Signal, ...] = (*INPUTS, OUTPUT)
 BY_NAME: dict[str, Signal] = {s.name: s for s in ALL}

@@ -101,6 +101,15 @@ def test_pil_bit_identical_to_host_port(board, pil_runs, host_replies):
     assert any(s[0] == FAULT["BAD_FRAME"] for s in statuses), "bad-CRC packets must be announced by STATUS"
 
 
+@pytest.mark.parametrize("board", BOARDS)
+def test_pil_loses_no_byte(board, pil_runs, script):
+    """The device counted no more bad frames than the script sent bad packets: no byte of a
+    good packet was dropped on the way (an RX ring overrun would show here first)."""
+    (_, statuses), _ = pil_runs[board]
+    sent_bad = sum(1 for _, expects in script if not expects)
+    assert max(s[4] for s in statuses) <= sent_bad
+
+
 def test_pil_fault_paths(qemu, law_dir, pil_runs):
     board, port = qemu
     rd = PacketReader(port)

@@ -196,20 +196,26 @@ def law_define(law_dir, name):
 
 
 def run_script(port, script, window=3, timeout_s=5.0):
-    """Send script items [(wire, expects_torque)] keeping <= window requests in flight.
-    Returns (torques [(seq, flags, fault, tau)] in reply order, statuses [...])."""
+    """Send script items [(wire, expects_torque)] keeping <= window packets in flight.
+    Returns (torques [(seq, flags, fault, tau)] in reply order, statuses [...]).
+
+    A packet that gets no reply (bad CRC) stays in flight until a later reply shows the
+    device has consumed it: counting only the answered ones let 3 good + 2 bad packets
+    (~300 bytes) pile up in front of the firmware's 256-byte RX ring, which then dropped
+    bytes and with them replies (an intermittent PIL timeout)."""
     import time
 
     rd = PacketReader(port)
     torques, statuses = [], []
-    i = outstanding = 0
+    i = 0
+    flight = []          # expects_torque of each packet written and not yet known consumed
     expected = sum(1 for _, e in script if e)
     last = time.monotonic()
     while len(torques) < expected:
-        while i < len(script) and outstanding < window:
+        while i < len(script) and len(flight) < window:
             wire, expects = script[i]
             port.write(wire)
-            outstanding += 1 if expects else 0
+            flight.append(expects)
             i += 1
             if not expects:
                 break  # let a bad packet be consumed on its own
@@ -218,15 +224,20 @@ def run_script(port, script, window=3, timeout_s=5.0):
             for rid, d in recs:
                 if rid == ID_TORQUE:
                     torques.append(unpack_torque(d))
-                    outstanding -= 1
+                    while flight and not flight[0]:   # the unanswered packets before this reply
+                        flight.pop(0)
+                    if flight:
+                        flight.pop(0)
                     got = True
                 elif rid == ID_STATUS:
                     statuses.append(unpack_status(d))
+        if i == len(script) and flight and not any(flight):
+            flight.clear()                             # only unanswered packets left at the end
         if got:
             last = time.monotonic()
         elif time.monotonic() - last > timeout_s:
             raise TimeoutError(f"no TORQUE for {timeout_s} s after {len(torques)}/{expected} replies; "
-                               f"sent up to script item {i}, {outstanding} outstanding, last replies "
+                               f"sent up to script item {i}, {len(flight)} packets in flight, last replies "
                                f"{torques[-3:]}, last STATUS (fault, mode, last_seq, rx, bad) {statuses[-3:]}, "
                                f"undecodable packets {len(rd.bad)}: {rd.bad[-2:]}")
     return torques, statuses

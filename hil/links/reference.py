@@ -10,6 +10,7 @@ import collections
 import math
 
 from hil.codec import LAW_INPUTS, Codec
+from host.signals import FLAG
 
 from . import Frame, Link
 
@@ -19,9 +20,9 @@ def reference_reply(codec: Codec, controller, raw_inputs: dict, seq: int) -> Fra
     phys = codec.dequantise_inputs(raw_inputs)
     tau = float(controller.torque(*(phys[k] for k in LAW_INPUTS)))
     limit = controller.cfg.limits.torque
-    flags = 1 if abs(tau) >= limit else 0  # UPRISE_FLAG_SATURATED
+    flags = FLAG["SATURATED"] if abs(tau) >= limit else 0
     if not math.isfinite(tau):
-        return codec.torque_frame(seq, 0, flags=4, fault=5)  # REJECTED -> ENVELOPE, tau 0
+        return codec.torque_frame(seq, 0, flags=FLAG["REJECTED"], fault=codec.fault("ENVELOPE"))
     return codec.torque_frame(seq, codec.quantise("tau", tau), flags=flags)
 
 
@@ -46,7 +47,7 @@ class ReferenceLink(Link):
             raw = {k: v for part in self._parts.values() for k, v in part.items()}
             self._parts.clear()
             if any(k not in raw for k in LAW_INPUTS):
-                self._out.append(self.codec.torque_frame(vals["seq"], 0, fault=2))  # INCOMPLETE
+                self._out.append(self.codec.torque_frame(vals["seq"], 0, fault=self.codec.fault("INCOMPLETE")))
             else:
                 self._out.append(reference_reply(self.codec, self.controller, raw, vals["seq"]))
 

@@ -85,7 +85,7 @@ typedef struct {
 
 #define UPRISE_FLAG_SATURATED   (1u << 0)  /* torque clipped to the configured limit */
 #define UPRISE_FLAG_ENVELOPE    (1u << 1)  /* an input is outside the declared envelope: tau = 0 */
-#define UPRISE_FLAG_REJECTED    (1u << 2)  /* input rejected (cannot be evaluated safely): tau = 0 */
+#define UPRISE_FLAG_REJECTED    (1u << 2)  /* an input is INT32_MIN, the wire's "no value": tau = 0 */
 #define UPRISE_FLAG_OVERFLOW    (1u << 3)  /* an internal saturating operation clipped */
 
 void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out);  /* pure: no state */
