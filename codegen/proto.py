@@ -101,6 +101,7 @@ class Schema:
     enums: Mapping[str, Mapping[str, int]]
     messages: tuple[Message, ...]
     text_hash: str = field(default="")
+    serial_max_payload: int = 64      # [serial] max_payload: bytes of records in one packet
 
     def by_name(self, name: str) -> Message:
         for m in self.messages:
@@ -126,6 +127,11 @@ def load_schema(path: str | Path | None = None) -> Schema:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise UserError(f"{p}: not valid TOML: {exc}") from None
     frame_len = int(doc.get("frame_len", 8))
+    serial = doc.get("serial", {})
+    max_payload = serial.get("max_payload", 64) if isinstance(serial, dict) else None
+    if not isinstance(max_payload, int) or isinstance(max_payload, bool) or not 11 <= max_payload <= 250:
+        raise UserError(f"{p.name}: serial.max_payload must be an integer in 11..250 (one record of a "
+                        f"classic frame .. one COBS block), got {max_payload!r}")
     nodes = tuple(doc.get("nodes", ("HARNESS", "DUT")))
     enums = {k: dict(v) for k, v in doc.get("enum", {}).items()}
     messages: list[Message] = []
@@ -185,6 +191,7 @@ def load_schema(path: str | Path | None = None) -> Schema:
             comment=str(m.get("comment", "")), signals=tuple(sigs), reserved=reserved,
             length=mlen, fd=fd))
     return Schema(version=int(doc.get("schema_version", 1)), frame_len=frame_len, nodes=nodes,
+                  serial_max_payload=max_payload,
                   enums=enums, messages=tuple(messages),
                   text_hash=hashlib.sha256(raw_text).hexdigest())
 

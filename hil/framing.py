@@ -1,7 +1,8 @@
 """Serial framing of the uprise messages (docs/interfaces.md section 4).
 
 A packet is ``COBS(payload || crc16_le) || 0x00``; the payload is records
-``id (u16 LE) | len (u8) | data[len]``, at most 64 bytes. COBS makes 0x00 a reliable
+``id (u16 LE) | len (u8) | data[len]``, at most MAX_PAYLOAD bytes (the schema's
+[serial] max_payload, 64). COBS makes 0x00 a reliable
 packet boundary, so a receiver that lost bytes (or started mid-stream) resynchronises at
 the next 0x00; the CRC catches the rest. Same format in the firmware's C.
 """
@@ -9,9 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from codegen.proto import load_schema
 from host.errors import UserError
 
-MAX_PAYLOAD = 64
+MAX_PAYLOAD = load_schema().serial_max_payload
 RECORD_HEADER = 3
 CRC_LEN = 2
 #: Longest encoded packet without its delimiter: COBS adds 1 byte per 254 (here 1).

@@ -1,13 +1,14 @@
 /* Serial link layer (docs/interfaces.md s.4): packet = COBS(payload || crc16 LE) || 0x00,
- * payload = records id (u16 LE) | len (u8) | data[len], max 64 bytes.
+ * payload = records id (u16 LE) | len (u8) | data[len], at most SERLINK_MAX_PAYLOAD bytes.
  * Used unchanged by the STM32 USART transport and the host port's pty/tty transport. */
 #ifndef UPRISE_SERLINK_H
 #define UPRISE_SERLINK_H
 #include <stddef.h>
 #include <stdint.h>
 #include "cobs.h"
+#include "uprise_proto.h"
 
-#define SERLINK_MAX_PAYLOAD 64u
+#define SERLINK_MAX_PAYLOAD UPRISE_SERIAL_MAX_PAYLOAD  /* codegen/schema/messages.toml [serial] */
 #define SERLINK_MAX_RAW (SERLINK_MAX_PAYLOAD + 2u)              /* payload + crc16 */
 #define SERLINK_MAX_WIRE (COBS_MAX_ENCODED(SERLINK_MAX_RAW) + 1u) /* + 0x00 delimiter */
 #define SERLINK_REC_HDR 3u
