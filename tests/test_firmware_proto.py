@@ -200,9 +200,10 @@ def run_script(port, script, window=3, timeout_s=5.0):
     Returns (torques [(seq, flags, fault, tau)] in reply order, statuses [...]).
 
     A packet that gets no reply (bad CRC) stays in flight until a later reply shows the
-    device has consumed it: counting only the answered ones let 3 good + 2 bad packets
-    (~300 bytes) pile up in front of the firmware's 256-byte RX ring, which then dropped
-    bytes and with them replies (an intermittent PIL timeout)."""
+    device has consumed it, so the bytes in flight stay under the firmware's 256-byte RX
+    ring on any link (QEMU's USART holds the sender back one byte at a time, so there even
+    650 bytes in one write lose nothing; a real UART at full speed would overrun). On a
+    stall the error names what was in flight and the device's last STATUS."""
     import time
 
     rd = PacketReader(port)
