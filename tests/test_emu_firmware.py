@@ -256,9 +256,9 @@ def patched_build(law_dir, tmp_path, monkeypatch, board, old, new):
 
 
 def test_filter_bank_in_mask_mode_breaks_the_run(law_dir, tmp_path, monkeypatch):
-    """bxcan.c sets banks 0/1 to identifier-list mode; in mask mode FR1 = 0x120 | 0x121 << 16
+    """bxcan.c sets its banks to identifier-list mode; in mask mode FR1 = 0x120 | 0x121 << 16
     is id 0x120 with mask 0x121, which drops STATE_TH (0x121): every step is INCOMPLETE."""
-    elf = patched_build(law_dir, tmp_path, monkeypatch, "f103", "CAN_FM1R |= 3u;", "CAN_FM1R &= ~3u;")
+    elf = patched_build(law_dir, tmp_path, monkeypatch, "f103", "CAN_FM1R |= RX_BANK_MASK;", "CAN_FM1R &= ~RX_BANK_MASK;")
     rep, prof, _, _ = closed_loop(elf, "f103", f"virtual:emu-{uuid.uuid4().hex[:8]}", law_dir, steps=30)
     assert not rep["pass"]
     assert rep["fault_steps"] == 30 and set(rep["faults_seen"]) == {"INCOMPLETE"}

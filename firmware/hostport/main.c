@@ -123,10 +123,9 @@ void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
 
 static int open_can(const char *ifname, int fd_frames)
 {
-    static const canid_t ids[] = {UPRISE_ID_STATE_X, UPRISE_ID_STATE_TH, UPRISE_ID_REF_X,
-                                  UPRISE_ID_REF_A, UPRISE_ID_COMMIT, UPRISE_ID_STATE_FD};
-    /* classic: the five ids of the bxCAN filter banks; --fd: STATE_FD too */
-    const size_t n_ids = fd_frames ? sizeof ids / sizeof ids[0] : sizeof ids / sizeof ids[0] - 1u;
+    static const canid_t ids[] = {UPRISE_RX_IDS};
+    /* classic: the ids of the bxCAN filter banks; --fd: the CAN FD-only ones too (schema) */
+    const size_t n_ids = fd_frames ? UPRISE_N_RX : UPRISE_N_RX_CLASSIC;
     struct can_filter filt[sizeof ids / sizeof ids[0]];
     struct sockaddr_can addr;
     struct ifreq ifr;

@@ -26,6 +26,18 @@ static int wait_msr(uint32_t want)
 /* 16-bit filter image of a standard id: STID in bits 15:5, RTR = IDE = 0 (RM0090 fig. 342). */
 #define F16(id) ((uint32_t)(id) << 5)
 
+/* The classic ids the device receives; filter banks hold four each in 16-bit list mode. */
+static const uint32_t rx_ids[] = {UPRISE_RX_IDS};
+#define RX_BANKS ((UPRISE_N_RX_CLASSIC + 3u) / 4u)
+#define RX_BANK_MASK ((1u << RX_BANKS) - 1u)
+/* 14 banks on the F103's single CAN (RM0008), 28 shared on the F405: keep within 14. */
+typedef char rx_banks_fit[(UPRISE_N_RX_CLASSIC >= 1u && RX_BANKS <= 14u) ? 1 : -1];
+
+static uint32_t rx_id(uint32_t i)
+{
+    return rx_ids[(i < UPRISE_N_RX_CLASSIC) ? i : UPRISE_N_RX_CLASSIC - 1u];
+}
+
 int bxcan_init(uint32_t btr)
 {
     ready = 0u;
@@ -39,17 +51,19 @@ int bxcan_init(uint32_t btr)
     CAN_MCR |= CAN_MCR_ABOM | CAN_MCR_TXFP; /* recover from bus-off; send in request order */
     CAN_BTR = btr;
 
-    /* Filter banks 0 and 1 in 16-bit identifier-list mode: exactly 0x120..0x124 to FIFO0. */
+    /* Filter banks in 16-bit identifier-list mode (RM0008 s.24.7.4): exactly the classic ids
+     * the device receives (UPRISE_RX_IDS, from the schema), four per bank, the last one
+     * repeated to fill a bank, all to FIFO0. */
     CAN_FMR |= CAN_FMR_FINIT;
-    CAN_FA1R &= ~3u;
-    CAN_FM1R |= 3u;
-    CAN_FS1R &= ~3u;
-    CAN_FFA1R &= ~3u;
-    CAN_FR1(0u) = F16(UPRISE_ID_STATE_X) | (F16(UPRISE_ID_STATE_TH) << 16);
-    CAN_FR2(0u) = F16(UPRISE_ID_REF_X) | (F16(UPRISE_ID_REF_A) << 16);
-    CAN_FR1(1u) = F16(UPRISE_ID_COMMIT) | (F16(UPRISE_ID_COMMIT) << 16);
-    CAN_FR2(1u) = F16(UPRISE_ID_COMMIT) | (F16(UPRISE_ID_COMMIT) << 16);
-    CAN_FA1R |= 3u;
+    CAN_FA1R &= ~RX_BANK_MASK;
+    CAN_FM1R |= RX_BANK_MASK;
+    CAN_FS1R &= ~RX_BANK_MASK;
+    CAN_FFA1R &= ~RX_BANK_MASK;
+    for (uint32_t b = 0u; b < RX_BANKS; b++) {
+        CAN_FR1(b) = F16(rx_id(4u * b)) | (F16(rx_id(4u * b + 1u)) << 16);
+        CAN_FR2(b) = F16(rx_id(4u * b + 2u)) | (F16(rx_id(4u * b + 3u)) << 16);
+    }
+    CAN_FA1R |= RX_BANK_MASK;
     CAN_FMR &= ~CAN_FMR_FINIT;
 
     CAN_IER = CAN_IER_FMPIE0 | CAN_IER_FOVIE0;
