@@ -80,6 +80,8 @@ class Message:
     reserved: tuple[tuple[int, int], ...] = ()
     length: int = 8                   # bytes on the wire (8 classic; an FD length when fd)
     fd: bool = False                  # CAN FD frame only (no classic encoding exists)
+    e2e_profile: str | None = None    # "P11" / "P05" (AUTOSAR E2E), None: unprotected
+    e2e_data_id: int = 0
 
     @property
     def lname(self) -> str:
@@ -100,6 +102,7 @@ class Schema:
     enums: Mapping[str, Mapping[str, int]]
     messages: tuple[Message, ...]
     text_hash: str = field(default="")
+    e2e: Mapping[str, int] = field(default_factory=dict)
 
     def by_name(self, name: str) -> Message:
         for m in self.messages:
@@ -178,14 +181,45 @@ def load_schema(path: str | Path | None = None) -> Schema:
                 used[byte] = "reserved"
         if None in used:
             raise UserError(f"{where}: byte {used.index(None)} is neither a signal nor reserved")
+        prof, did = _e2e_of(m.get("e2e"), sigs, where)
         messages.append(Message(
             id=mid, name=name, sender=sender,
             receivers=tuple(n for n in nodes if n != sender),
             comment=str(m.get("comment", "")), signals=tuple(sigs), reserved=reserved,
-            length=mlen, fd=fd))
+            length=mlen, fd=fd, e2e_profile=prof, e2e_data_id=did))
+    e2e = {k: int(v) for k, v in doc.get("e2e", {}).items()}
+    for k in ("max_delta_p11", "max_delta_p05", "parts_data_id"):
+        if k not in e2e:
+            raise UserError(f"{p.name}: [e2e] needs {k}")
+    if not 1 <= e2e["max_delta_p11"] <= 7 or not 1 <= e2e["max_delta_p05"] <= 127:
+        raise UserError(f"{p.name}: [e2e] max_delta must be under half the counter range")
     return Schema(version=int(doc.get("schema_version", 1)), frame_len=frame_len, nodes=nodes,
                   enums=enums, messages=tuple(messages),
-                  text_hash=hashlib.sha256(raw_text).hexdigest())
+                  text_hash=hashlib.sha256(raw_text).hexdigest(), e2e=e2e)
+
+
+#: AUTOSAR E2E profile -> the (name, C type, offset) of its header signals.
+E2E_HEADERS = {"P11": (("e2e_crc", "uint8_t", 0), ("e2e_ctr", "uint8_t", 1)),
+               "P05": (("e2e_crc", "uint16_t", 0), ("e2e_ctr", "uint8_t", 2))}
+
+
+def _e2e_of(spec, sigs: list[Signal], where: str) -> tuple[str | None, int]:
+    """Validate a message's e2e table: known profile, data ID range, header signals in place."""
+    if spec is None:
+        if any(s.name.startswith("e2e_") for s in sigs):
+            raise UserError(f"{where}: e2e_* signals without an e2e table")
+        return None, 0
+    prof, did = spec.get("profile"), spec.get("data_id")
+    if prof not in E2E_HEADERS:
+        raise UserError(f"{where}: e2e profile {prof!r} not one of {sorted(E2E_HEADERS)}")
+    limit = 0xFFF if prof == "P11" else 0xFFFF   # P11 NIBBLE mode carries a 12-bit data ID
+    if isinstance(did, bool) or not isinstance(did, int) or not 0 <= did <= limit:
+        raise UserError(f"{where}: e2e data_id {did!r} outside 0..0x{limit:X} for {prof}")
+    have = {s.name: (s.ctype, s.offset) for s in sigs}
+    for name, ctype, off in E2E_HEADERS[prof]:
+        if have.get(name) != (ctype, off):
+            raise UserError(f"{where}: {prof} needs signal {name} ({ctype}) at byte {off}")
+    return prof, did
 
 
 def check_qformats(schema: Schema, qformats: Mapping[str, int]) -> dict[str, int]:
@@ -249,9 +283,10 @@ def render_c_header_text(schema: Schema, qformats: Mapping[str, int]) -> str:
         reserved = [b for a, e in m.reserved for b in range(a, e)]
         msgs.append({"id": m.id, "name": m.name, "lname": m.lname, "sender": m.sender,
                      "comment": m.comment, "signals": sigs, "reserved": reserved,
-                     "reserved_ranges": list(m.reserved), "length": m.length, "fd": m.fd})
+                     "reserved_ranges": list(m.reserved), "length": m.length, "fd": m.fd,
+                     "e2e": m.e2e_profile, "data_id": m.e2e_data_id})
     return _template_env().get_template("uprise_proto.h.j2").render(
-        schema=schema, messages=msgs, enums=schema.enums, qformats=q,
+        schema=schema, messages=msgs, enums=schema.enums, qformats=q, e2e=schema.e2e,
         q_keys=[k for k in Q_KEYS if k in q], hash=schema_hash(schema, q))
 
 

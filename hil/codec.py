@@ -4,6 +4,8 @@ Physical floats -> raw ints with the law's Q formats (round half away from zero,
 ``lround``, then saturation to the int32 container), and raw ints <-> frames (8 bytes
 classic; STATE_FD is one 48-byte CAN FD frame). The
 harness feeds the dequantised values to the float reference so both see the same inputs.
+Every request and reply carries an AUTOSAR E2E header (profile 11 on classic frames,
+profile 5 on STATE_FD), computed here with the autosar-e2e package (docs/protocol.md).
 """
 from __future__ import annotations
 
@@ -23,6 +25,63 @@ REQUEST_MESSAGES = ("STATE_X", "STATE_TH", "REF_X", "REF_A", "COMMIT")
 REQUEST_MESSAGE_FD = "STATE_FD"
 
 INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
+#: E2E counter range per profile (P11: 0..14, P05: 0..255).
+E2E_MOD = {"P11": 15, "P05": 256}
+
+
+def e2e_protect(m: Message, data: bytes, counter: int) -> bytes:
+    """``data`` with the message's E2E header written for ``counter`` (autosar-e2e)."""
+    from e2e import p05, p11
+
+    buf = bytearray(data)
+    if m.e2e_profile == "P11":
+        buf[1] = counter % 15
+        p11.e2e_p11_protect(buf, m.e2e_data_id, data_id_mode=p11.E2E_P11_DATAID_NIBBLE,
+                            increment_counter=False)
+    else:
+        buf[2] = counter & 0xFF
+        p05.e2e_p05_protect(buf, m.e2e_data_id, increment_counter=False)
+    return bytes(buf)
+
+
+def e2e_check(m: Message, data: bytes) -> str:
+    """"ok", "data_id" (P11 nibble not this message's) or "crc"."""
+    from e2e import p05, p11
+
+    if m.e2e_profile == "P11":
+        if (data[1] >> 4) != ((m.e2e_data_id >> 8) & 0xF):
+            return "data_id"
+        ok = p11.e2e_p11_check(bytearray(data), m.e2e_data_id, data_id_mode=p11.E2E_P11_DATAID_NIBBLE)
+    else:
+        ok = p05.e2e_p05_check(bytes(data), m.e2e_data_id)
+    return "ok" if ok else "crc"
+
+
+def e2e_counter(m: Message, data: bytes) -> int:
+    return data[1] & 0x0F if m.e2e_profile == "P11" else data[2]
+
+
+class E2EReceiver:
+    """The receiver's counter window per message (like the firmware's): "ok", "repeated"
+    (delta 0) or "window" (delta beyond max_delta, or the invalid P11 counter 15)."""
+
+    def __init__(self, schema: Schema):
+        self.max_delta = {"P11": schema.e2e["max_delta_p11"], "P05": schema.e2e["max_delta_p05"]}
+        self.last: dict[int, int] = {}
+
+    def check(self, m: Message, counter: int, resync: bool = False) -> str:
+        mod = E2E_MOD[m.e2e_profile]
+        if counter >= mod:
+            return "window"
+        last = self.last.get(m.id)
+        if last is not None and not resync:
+            delta = (counter - last) % mod
+            if delta == 0:
+                return "repeated"
+            if delta > self.max_delta[m.e2e_profile]:
+                return "window"
+        self.last[m.id] = counter
+        return "ok"
 
 
 def quantise(phys: float, q: int) -> int:
@@ -40,19 +99,28 @@ def quantise(phys: float, q: int) -> int:
 
 @dataclass(frozen=True)
 class Torque:
-    seq: int
+    ctr: int    # E2E counter: the request's (echo)
     flags: int
     fault: int
-    tau: int  # raw, Q_tau
+    tau: int    # raw, Q_tau
 
 
 @dataclass(frozen=True)
 class Status:
+    ctr: int
     fault: int
     mode: int
     last_seq: int
-    rx_frames: int
     bad_frames: int
+
+
+@dataclass(frozen=True)
+class StatusE2E:
+    ctr: int
+    rx_frames: int
+    crc_errors: int
+    data_id_errors: int
+    counter_errors: int
 
 
 class Codec:
@@ -65,6 +133,8 @@ class Codec:
         self._structs = {m.id: [(s, struct.Struct("<" + s.struct_code)) for s in m.signals]
                          for m in self.schema.messages}
         self.ids = {m.name: m.id for m in self.schema.messages}
+        self._tx_ctr: dict[int, int] = {}     # E2E sender counters, per message
+        self.rx = E2EReceiver(self.schema)     # E2E receiver state of the replies
 
     # -- scaling ------------------------------------------------------------------
     def quantise(self, key: str, phys: float) -> int:
@@ -93,10 +163,15 @@ class Codec:
             return m
         return self.schema.by_name(name_or_id)
 
-    def pack(self, name_or_id: str | int, values: Mapping[str, int] | None = None, **kw: int) -> bytes:
-        """Raw signal values -> frame bytes (reserved bytes 0); every signal must be given."""
+    def pack(self, name_or_id: str | int, values: Mapping[str, int] | None = None, *,
+             counter: int | None = None, **kw: int) -> bytes:
+        """Raw signal values -> frame bytes (reserved bytes 0); every signal must be given.
+        An E2E message takes ``counter=`` (its header is computed) or raw e2e_crc/e2e_ctr."""
         m = self.message(name_or_id)
         vals = dict(values or {}, **kw)
+        if m.e2e_profile and counter is not None:
+            vals.setdefault("e2e_crc", 0)
+            vals.setdefault("e2e_ctr", 0)
         buf = bytearray(m.length)
         for sig, st in self._structs[m.id]:
             if sig.name not in vals:
@@ -107,7 +182,25 @@ class Codec:
             st.pack_into(buf, sig.offset, v)
         if vals:
             raise UserError(f"{m.name}: unknown signal(s) {sorted(vals)}")
+        if m.e2e_profile and counter is not None:
+            return e2e_protect(m, bytes(buf), counter)
         return bytes(buf)
+
+    def next_counter(self, name: str) -> int:
+        """The sender's E2E counter for the next ``name`` frame (P11 0..14, P05 0..255)."""
+        m = self.message(name)
+        c = self._tx_ctr.get(m.id, -1)
+        c = (c + 1) % E2E_MOD[m.e2e_profile]
+        self._tx_ctr[m.id] = c
+        return c
+
+    def parts_crc(self, raw_inputs: Mapping[str, int]) -> int:
+        """COMMIT.parts_crc: CRC-16/CCITT-FALSE over the four parts' 32 bytes + the parts data ID."""
+        from e2e.crc import calculate_crc16
+
+        r = raw_inputs
+        body = struct.pack("<8i", *(r[k] for k in LAW_INPUTS))
+        return calculate_crc16(body + self.schema.e2e["parts_data_id"].to_bytes(2, "little"))
 
     def unpack(self, name_or_id: str | int, data: bytes) -> dict[str, int]:
         """Frame bytes -> raw signal values; wrong length is a UserError (malformed frame)."""
@@ -130,14 +223,21 @@ class Codec:
         r = raw_inputs
         if fd:
             vals = {k: r[k] for k in LAW_INPUTS}
-            return [(ids[REQUEST_MESSAGE_FD], self.pack(REQUEST_MESSAGE_FD, vals, seq=seq & 0xFFFF, cmd=cmd))]
+            return [(ids[REQUEST_MESSAGE_FD], self.pack(REQUEST_MESSAGE_FD, vals, seq=seq & 0xFFFF, cmd=cmd,
+                                                        counter=self.next_counter(REQUEST_MESSAGE_FD)))]
         return [
             (ids["STATE_X"], self.pack("STATE_X", x=r["x"], xdot=r["xdot"])),
             (ids["STATE_TH"], self.pack("STATE_TH", theta=r["theta"], thetadot=r["thetadot"])),
             (ids["REF_X"], self.pack("REF_X", x_d=r["x_d"], xdot_d=r["xdot_d"])),
             (ids["REF_A"], self.pack("REF_A", xddot_d=r["xddot_d"], phi=r["phi"])),
-            (ids["COMMIT"], self.pack("COMMIT", seq=seq & 0xFFFF, cmd=cmd)),
+            (ids["COMMIT"], self.pack("COMMIT", seq=seq & 0xFFFF, cmd=cmd, parts_crc=self.parts_crc(r),
+                                      counter=self.next_counter("COMMIT"))),
         ]
+
+    def reply_counter(self, frames: list[tuple[int, bytes]]) -> int:
+        """The E2E counter TORQUE must echo for a request (its last frame's, modulo 15)."""
+        can_id, data = frames[-1]
+        return e2e_counter(self.message(can_id), data) % 15
 
     def parse_request(self, frames: Iterable[tuple[int, bytes]]) -> tuple[dict[str, int], int, int]:
         """Inverse of request_frames (for fake devices): (raw_inputs, seq, cmd)."""
@@ -147,19 +247,35 @@ class Codec:
             vals = self.unpack(can_id, data)
             if can_id in (self.ids["COMMIT"], self.ids[REQUEST_MESSAGE_FD]):
                 seq, cmd = vals.pop("seq"), vals.pop("cmd")
+                for k in ("e2e_crc", "e2e_ctr", "parts_crc"):
+                    vals.pop(k, None)
             raw.update(vals)
         missing = [k for k in LAW_INPUTS if k not in raw]
         if missing or seq is None:
             raise UserError(f"incomplete request: missing {missing or ['COMMIT']}")
         return raw, seq, cmd
 
-    def torque_frame(self, seq: int, tau: int, flags: int = 0, fault: int = 0) -> tuple[int, bytes]:
-        return self.ids["TORQUE"], self.pack("TORQUE", seq=seq & 0xFFFF, flags=flags, fault=fault, tau=tau)
+    def torque_frame(self, ctr: int, tau: int, flags: int = 0, fault: int = 0) -> tuple[int, bytes]:
+        """TORQUE echoing the request's E2E counter ``ctr`` (fake devices)."""
+        return self.ids["TORQUE"], self.pack("TORQUE", flags=flags, fault=fault, tau=tau, counter=ctr % 15)
 
-    def decode_reply(self, can_id: int, data: bytes) -> Torque | Status:
-        """A DUT frame -> Torque or Status; any other id or length is a UserError."""
-        if can_id == self.ids["TORQUE"]:
-            return Torque(**self.unpack(can_id, data))
-        if can_id == self.ids["STATUS"]:
-            return Status(**self.unpack(can_id, data))
-        raise UserError(f"unexpected frame id 0x{can_id:03x} from the device")
+    def decode_reply(self, can_id: int, data: bytes) -> Torque | Status | StatusE2E:
+        """A DUT frame -> Torque, Status or StatusE2E; any other id or length, a wrong E2E
+        CRC or data ID, and a repeated or out-of-window STATUS counter are a UserError.
+        (TORQUE's counter is the request's echo: the caller compares it.)"""
+        kinds = {self.ids["TORQUE"]: Torque, self.ids["STATUS"]: Status, self.ids["STATUS_E2E"]: StatusE2E}
+        kind = kinds.get(can_id)
+        if kind is None:
+            raise UserError(f"unexpected frame id 0x{can_id:03x} from the device")
+        m = self.message(can_id)
+        vals = self.unpack(can_id, data)
+        why = e2e_check(m, data)
+        if why != "ok":
+            raise UserError(f"{m.name}: wrong E2E {'CRC' if why == 'crc' else 'data ID'}")
+        ctr = e2e_counter(m, data)
+        if kind is not Torque:
+            fresh = self.rx.check(m, ctr)
+            if fresh != "ok":
+                raise UserError(f"{m.name}: E2E counter {ctr} {'repeated' if fresh == 'repeated' else 'out of window'}")
+        del vals["e2e_crc"], vals["e2e_ctr"]
+        return kind(ctr=ctr, **vals)

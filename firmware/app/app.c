@@ -19,6 +19,11 @@
  * 15 lost steps in a row are tolerated; a repeat, an older or a far-jumping seq is a replay
  * or a foreign sender and is ignored. cmd = RESET (the harness's first step) resynchronises. */
 #define SEQ_WINDOW 16u
+/* End-to-end protection (docs/protocol.md): every request frame with an E2E header is
+ * checked before anything in it is used; a wrong data ID, a wrong CRC, a repeated or
+ * out-of-window counter each reject the frame (and any pending parts) with their own fault
+ * code and counter. cmd = RESET (checked by the CRC) resynchronises the counter, as it
+ * does the seq. */
 
 typedef struct {
     uprise_law_in_t in;       /* parts received since the last COMMIT */
@@ -32,6 +37,15 @@ typedef struct {
     uint16_t last_seq;
     uint16_t rx_frames;
     uint16_t bad_frames;
+    uint16_t crc_errors;      /* E2E rejections by class (STATUS_E2E) */
+    uint8_t data_id_errors;
+    uint8_t counter_errors;
+    uint8_t ctr_valid_commit; /* a COMMIT / STATE_FD counter was accepted since boot */
+    uint8_t ctr_valid_fd;
+    uint8_t last_ctr_commit;
+    uint8_t last_ctr_fd;
+    uint8_t tx_ctr_status;    /* our own E2E counters */
+    uint8_t tx_ctr_status_e2e;
     uint32_t ticks_since_commit;
     uint32_t status_ticks;
     int32_t tau_cmd;
@@ -57,12 +71,23 @@ static uint8_t app_mode(void)
     return (uint8_t)((g.had_step != 0u) ? UPRISE_MODE_RUN : UPRISE_MODE_IDLE);
 }
 
+static uint8_t next_ctr(uint8_t *c)
+{
+    *c = (uint8_t)((*c + 1u) % UPRISE_E2E_P11_COUNTER_MOD);
+    return *c;
+}
+
+/* STATUS, then STATUS_E2E (the rejections by class). */
 static void send_status(void)
 {
     uint8_t d[UPRISE_FRAME_LEN];
     g.reported = app_fault();
-    uprise_pack_status(d, g.reported, app_mode(), g.last_seq, g.rx_frames, g.bad_frames);
+    uprise_pack_status(d, 0u, 0u, g.reported, app_mode(), g.last_seq, g.bad_frames);
+    uprise_e2e_protect_status(d, next_ctr(&g.tx_ctr_status));
     transport_send(UPRISE_ID_STATUS, d, (uint8_t)UPRISE_FRAME_LEN);
+    uprise_pack_status_e2e(d, 0u, 0u, g.rx_frames, g.crc_errors, g.data_id_errors, g.counter_errors);
+    uprise_e2e_protect_status_e2e(d, next_ctr(&g.tx_ctr_status_e2e));
+    transport_send(UPRISE_ID_STATUS_E2E, d, (uint8_t)UPRISE_FRAME_LEN);
 }
 
 /* STATUS "whenever the fault code changes" (interfaces.md s.3). */
@@ -94,6 +119,15 @@ void app_init(uint8_t boot_fault)
     g.last_seq = 0u;
     g.rx_frames = 0u;
     g.bad_frames = 0u;
+    g.crc_errors = 0u;
+    g.data_id_errors = 0u;
+    g.counter_errors = 0u;
+    g.ctr_valid_commit = 0u;
+    g.ctr_valid_fd = 0u;
+    g.last_ctr_commit = 0u;
+    g.last_ctr_fd = 0u;
+    g.tx_ctr_status = UPRISE_E2E_P11_COUNTER_MOD - 1u; /* the first one sent is 0 */
+    g.tx_ctr_status_e2e = UPRISE_E2E_P11_COUNTER_MOD - 1u;
     g.ticks_since_commit = 0u;
     g.status_ticks = 0u;
     g.tau_cmd = 0;
@@ -119,6 +153,47 @@ void app_on_bad_frame(void)
         g.transient = (uint8_t)UPRISE_FAULT_BAD_FRAME;
     }
     status_if_changed();
+}
+
+/* A request frame failed its E2E check (class = fault code E2E_*): ignored, parts dropped. */
+static void reject_e2e(uint8_t fault)
+{
+    if (fault == UPRISE_FAULT_E2E_CRC) {
+        g.crc_errors++;
+    } else if (fault == UPRISE_FAULT_E2E_DATA_ID) {
+        g.data_id_errors++;
+    } else {
+        g.counter_errors++;
+    }
+    g.bad_frames++;
+    drop_parts();
+    if (g.transient != UPRISE_FAULT_TIMEOUT) { /* as app_on_bad_frame: TIMEOUT stays the cause */
+        g.transient = fault;
+    }
+    status_if_changed();
+}
+
+static uint8_t e2e_class(int check)
+{
+    return (uint8_t)((check == UPRISE_E2E_BAD_DATA_ID) ? UPRISE_FAULT_E2E_DATA_ID : UPRISE_FAULT_E2E_CRC);
+}
+
+/* The counter window: 1..max_delta ahead of the last accepted one, or a resync (RESET, boot). */
+static int ctr_fresh(uint8_t ctr, uint8_t *last, uint8_t *valid, unsigned mod, unsigned max_delta,
+                     uint8_t cmd)
+{
+    if (ctr >= mod) {
+        return 0; /* P11 counter 15 is never sent */
+    }
+    if (cmd != UPRISE_CMD_RESET && *valid != 0u) {
+        unsigned delta = uprise_e2e_delta(ctr, *last, mod);
+        if (delta == 0u || delta > max_delta) {
+            return 0;
+        }
+    }
+    *last = ctr;
+    *valid = 1u;
+    return 1;
 }
 
 static int32_t abs_sat(int32_t v)
@@ -147,7 +222,20 @@ static void reject_seq(void)
     status_if_changed();
 }
 
-static void run_step(uint16_t seq, uint8_t cmd)
+/* parts_crc of COMMIT against the parts held (the group CRC of a full-precision step). */
+static int parts_crc_ok(uint16_t parts_crc)
+{
+    uint8_t b[UPRISE_E2E_PARTS_LEN];
+    uprise_pack_state_x(&b[0], g.in.x, g.in.xdot);
+    uprise_pack_state_th(&b[8], g.in.theta, g.in.thetadot);
+    uprise_pack_ref_x(&b[16], g.in.x_d, g.in.xdot_d);
+    uprise_pack_ref_a(&b[24], g.in.xddot_d, g.in.phi);
+    return uprise_parts_crc(b) == parts_crc;
+}
+
+/* group_ok: 0 when the parts fail COMMIT.parts_crc (fault E2E_CRC, no law, tau 0). ctr: the
+ * request's E2E counter, echoed in TORQUE. */
+static void run_step(uint16_t seq, uint8_t cmd, uint8_t ctr, int group_ok)
 {
     uint8_t d[UPRISE_FRAME_LEN];
     uprise_law_out_t out = {0, 0u};
@@ -158,6 +246,9 @@ static void run_step(uint16_t seq, uint8_t cmd)
     g.ticks_since_commit = 0u;
     if (g.parts != PARTS_ALL) {
         g.transient = (uint8_t)UPRISE_FAULT_INCOMPLETE;
+    } else if (group_ok == 0) {
+        g.crc_errors++;
+        g.transient = (uint8_t)UPRISE_FAULT_E2E_CRC;
     } else {
         if (cmd == UPRISE_CMD_RESET) {
             g.latched = UPRISE_FAULT_NONE;
@@ -179,7 +270,8 @@ static void run_step(uint16_t seq, uint8_t cmd)
     drop_parts();
     uint8_t fault = app_fault();
     g.tau_cmd = (fault == UPRISE_FAULT_NONE) ? out.tau : 0;
-    uprise_pack_torque(d, seq, flags, fault, g.tau_cmd);
+    uprise_pack_torque(d, 0u, 0u, flags, fault, g.tau_cmd);
+    uprise_e2e_protect_torque(d, (uint8_t)(ctr % UPRISE_E2E_P11_COUNTER_MOD));
     transport_send(UPRISE_ID_TORQUE, d, (uint8_t)UPRISE_FRAME_LEN);
     status_if_changed();
 }
@@ -194,17 +286,33 @@ static void run_step(uint16_t seq, uint8_t cmd)
 static void on_state_fd(const uint8_t *data, uint8_t len)
 {
     uint16_t seq = 0u;
+    uint16_t crc = 0u;
     uint8_t cmd = 0u;
+    uint8_t ctr = 0u;
     uprise_law_in_t in = {0, 0, 0, 0, 0, 0, 0, 0};
 
-    if (len != UPRISE_LEN_STATE_FD || uprise_reserved_zero_state_fd(data) == 0) {
+    if (len != UPRISE_LEN_STATE_FD) {
         app_on_bad_frame();
         return;
     }
-    uprise_unpack_state_fd(data, &in.x, &in.xdot, &in.theta, &in.thetadot, &in.x_d, &in.xdot_d,
-                           &in.xddot_d, &in.phi, &seq, &cmd);
+    int chk = uprise_e2e_check_state_fd(data, &ctr);
+    if (chk != UPRISE_E2E_OK) {
+        reject_e2e(e2e_class(chk));
+        return;
+    }
+    if (uprise_reserved_zero_state_fd(data) == 0) {
+        app_on_bad_frame();
+        return;
+    }
+    uprise_unpack_state_fd(data, &crc, &ctr, &in.x, &in.xdot, &in.theta, &in.thetadot, &in.x_d,
+                           &in.xdot_d, &in.xddot_d, &in.phi, &seq, &cmd);
     if (cmd != UPRISE_CMD_RUN && cmd != UPRISE_CMD_RESET) {
         app_on_bad_frame();
+        return;
+    }
+    if (ctr_fresh(ctr, &g.last_ctr_fd, &g.ctr_valid_fd, UPRISE_E2E_P05_COUNTER_MOD,
+                  UPRISE_E2E_MAX_DELTA_P05, cmd) == 0) {
+        reject_e2e((uint8_t)UPRISE_FAULT_E2E_COUNTER);
         return;
     }
     if (g.parts != 0u) {
@@ -217,7 +325,7 @@ static void on_state_fd(const uint8_t *data, uint8_t len)
     }
     g.in = in;
     g.parts = PARTS_ALL;
-    run_step(seq, cmd);
+    run_step(seq, cmd, ctr, 1);
 }
 
 void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
@@ -249,10 +357,24 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
         break;
     case UPRISE_ID_COMMIT: {
         uint16_t seq = 0u;
+        uint16_t parts_crc = 0u;
         uint8_t cmd = 0u;
-        uprise_unpack_commit(data, &seq, &cmd);
+        uint8_t crc = 0u;
+        uint8_t ctr = 0u;
+        int chk = uprise_e2e_check_commit(data, &ctr);
+        if (chk != UPRISE_E2E_OK) {
+            reject_e2e(e2e_class(chk)); /* drops the parts it would have committed */
+            return;
+        }
+        uprise_unpack_commit(data, &crc, &ctr, &seq, &cmd, &parts_crc);
         if (cmd != UPRISE_CMD_RUN && cmd != UPRISE_CMD_RESET) {
             app_on_bad_frame(); /* drops the parts it would have committed */
+            return;
+        }
+        ctr = (uint8_t)(ctr & 0x0Fu);
+        if (ctr_fresh(ctr, &g.last_ctr_commit, &g.ctr_valid_commit, UPRISE_E2E_P11_COUNTER_MOD,
+                      UPRISE_E2E_MAX_DELTA_P11, cmd) == 0) {
+            reject_e2e((uint8_t)UPRISE_FAULT_E2E_COUNTER);
             return;
         }
         g.rx_frames++;
@@ -260,7 +382,7 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
             reject_seq();
             return;
         }
-        run_step(seq, cmd);
+        run_step(seq, cmd, ctr, (g.parts == PARTS_ALL) ? parts_crc_ok(parts_crc) : 1);
         return;
     }
     default:
