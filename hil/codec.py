@@ -186,6 +186,11 @@ class Codec:
             return e2e_protect(m, bytes(buf), counter)
         return bytes(buf)
 
+    def protect(self, name_or_id: str | int, data: bytes, counter: int | None = None) -> bytes:
+        """Recompute an E2E header (after editing a frame); ``counter`` None keeps the frame's."""
+        m = self.message(name_or_id)
+        return e2e_protect(m, data, e2e_counter(m, data) if counter is None else counter)
+
     def next_counter(self, name: str) -> int:
         """The sender's E2E counter for the next ``name`` frame (P11 0..14, P05 0..255)."""
         m = self.message(name)

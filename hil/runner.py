@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hil.codec import LAW_INPUTS, Codec, Status
+from hil.codec import LAW_INPUTS, Codec, Status, StatusE2E
 from hil.links import Link, LinkError
 from hil.trace import Trace
 from host.errors import UserError
@@ -314,7 +314,7 @@ class Runner:
             tr.t_sched[k], tr.t_send[k] = sched - t0, t_send - t0
             try:
                 link.send_frames(frames)
-                reply, t_rx = self._wait_torque(k, seq, t_send, t0, ev)
+                reply, t_rx = self._wait_torque(k, codec.reply_counter(frames), t_send, t0, ev)
             except LinkError as exc:
                 tr.aborted = f"link lost ({exc}) at step {k}"
                 tr.steps = k
@@ -344,7 +344,8 @@ class Runner:
         tr.events_total = len(ev)
 
     def _wait_torque(self, step: int, seq: int, t_sent: float, t0: float, ev: list):
-        """Receive until TORQUE(seq) or the reply timeout; everything else becomes an event."""
+        """Receive until the TORQUE echoing E2E counter ``seq`` or the reply timeout; everything
+        else (and a reply failing its E2E check) becomes an event."""
         until = t_sent + self.opt.reply_timeout
         while True:
             left = until - time.perf_counter()
@@ -365,8 +366,10 @@ class Runner:
             if isinstance(msg, Status):
                 ev.append((step, EV_STATUS, msg.fault | (msg.mode << 8), msg.last_seq, t_rx - t0))
                 continue
-            if msg.seq != seq:
-                ev.append((step, EV_STALE_SEQ, msg.seq, seq, t_rx - t0))
+            if isinstance(msg, StatusE2E):
+                continue
+            if msg.ctr != seq:
+                ev.append((step, EV_STALE_SEQ, msg.ctr, seq, t_rx - t0))
                 continue
             return msg, t_rx
 
@@ -485,10 +488,11 @@ class Runner:
                     self._fault(step, fault, "STATUS")
             elif kind == EV_BAD_FRAME:
                 st.bad_frames += 1
-                self._event(step, "bad_frame", f"frame id 0x{a:03x} len {b} is no TORQUE/STATUS")
+                self._event(step, "bad_frame", f"frame id 0x{a:03x} len {b} is no TORQUE/STATUS "
+                                               f"that passes its E2E check")
             elif kind == EV_STALE_SEQ:
                 st.stale_seq += 1
-                self._event(step, "stale_seq", f"TORQUE seq {a}, expected {b}")
+                self._event(step, "stale_seq", f"TORQUE E2E counter {a}, expected {b} (the request's)")
             elif kind == EV_OVERRUN:
                 self._event(step, "missed", f"{a} period(s) lost before this step "
                                             f"({'waiting for a late reply' if b else 'the loop itself was late'})")

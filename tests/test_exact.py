@@ -288,7 +288,7 @@ def test_error_between_bound_and_ten_times_bound_is_a_violation(law_dir, factor,
             if got is not None and got[0] == codec.ids["TORQUE"]:
                 v = codec.unpack(got[0], got[1])
                 v["tau"] += off
-                got = (got[0], codec.pack(got[0], v))
+                got = (got[0], codec.protect(got[0], codec.pack(got[0], v)))
             return got
 
     opts = RunOptions(steps=20, tolerance=law.tolerance, tolerance_source=law.source, check_cffi=False,

@@ -43,13 +43,17 @@ def vectors(schema, n=12, seed=7):
 def test_schema_matches_interfaces_table(schema):
     ids = {m.name: m.id for m in schema.messages}
     assert ids == {"STATE_X": 0x120, "STATE_TH": 0x121, "REF_X": 0x122, "REF_A": 0x123,
-                   "COMMIT": 0x124, "STATE_FD": 0x128, "TORQUE": 0x130, "STATUS": 0x131}
+                   "COMMIT": 0x124, "STATE_FD": 0x128, "TORQUE": 0x130, "STATUS": 0x131,
+                   "STATUS_E2E": 0x132}
     assert {m.name for m in schema.messages if m.fd or m.length != 8} == {"STATE_FD"}
     qsig = {s.name for m in schema.messages for s in m.signals if s.q}
     assert qsig == set(proto.Q_KEYS)
     t = schema.by_name("TORQUE")
     assert [(s.name, s.offset, s.ctype) for s in t.signals] == [
-        ("seq", 0, "uint16_t"), ("flags", 2, "uint8_t"), ("fault", 3, "uint8_t"), ("tau", 4, "int32_t")]
+        ("e2e_crc", 0, "uint8_t"), ("e2e_ctr", 1, "uint8_t"), ("flags", 2, "uint8_t"), ("fault", 3, "uint8_t"),
+        ("tau", 4, "int32_t")]
+    assert {m.name: m.e2e_profile for m in schema.messages if m.e2e_profile} == {
+        "COMMIT": "P11", "STATE_FD": "P05", "TORQUE": "P11", "STATUS": "P11", "STATUS_E2E": "P11"}
     assert schema.enums["fault"]["HARDFAULT"] == 8
 
 
@@ -72,7 +76,8 @@ def test_header_names_of_interfaces_section6(schema, tmp_path):
                  "UPRISE_CMD_RESET 1u", "UPRISE_MODE_IDLE 0u", "UPRISE_MODE_RUN 1u",
                  "UPRISE_MODE_FAULT 2u",
                  "uprise_unpack_state_x(const uint8_t d[8], int32_t *x, int32_t *xdot)",
-                 "uprise_pack_torque(uint8_t d[8], uint16_t seq, uint8_t flags, uint8_t fault, int32_t tau)"]:
+                 "uprise_pack_torque(uint8_t d[8], uint8_t e2e_crc, uint8_t e2e_ctr, uint8_t flags, uint8_t fault, int32_t tau)",
+                 "uprise_e2e_check_commit(const uint8_t d[8], uint8_t *counter)"]:
         assert name in text
     assert "range [-128, 128] N*m" in text or "range [-128, 127.99999" in text
 
@@ -197,7 +202,7 @@ def test_dbc_decodes_like_the_codec(schema, c_output, tmp_path):
         assert dm.encode(want, scaling=True, strict=False) == data
     tau = db.get_message_by_name("TORQUE").get_signal_by_name("tau")
     assert tau.scale == 2.0 ** -24 and tau.unit == "N*m" and tau.byte_order == "little_endian"
-    fault = db.get_message_by_name("TORQUE").decode(codec.pack("TORQUE", seq=1, flags=0, fault=4, tau=0))["fault"]
+    fault = db.get_message_by_name("TORQUE").decode(codec.pack("TORQUE", flags=0, fault=4, tau=0, counter=1))["fault"]
     assert str(fault) == "FALL"
 
 
@@ -219,9 +224,9 @@ def test_codec_rejects_malformed_frames(schema):
     with pytest.raises(UserError, match="unknown message id 0x555"):
         codec.unpack(0x555, b"\0" * 8)
     with pytest.raises(UserError, match="outside uint16_t"):
-        codec.pack("COMMIT", seq=70000, cmd=0)
+        codec.pack("COMMIT", seq=70000, cmd=0, parts_crc=0, counter=0)
     with pytest.raises(UserError, match="missing signal cmd"):
-        codec.pack("COMMIT", seq=1)
+        codec.pack("COMMIT", seq=1, parts_crc=0, counter=0)
 
 
 def test_request_frames_round_trip(schema):
@@ -244,7 +249,7 @@ def test_state_fd_is_one_48_byte_fd_frame(schema, tmp_path):
 
     codec = Codec(QF, schema)
     m = schema.by_name("STATE_FD")
-    assert (m.id, m.length, m.fd, m.reserved) == (0x128, 48, True, ((35, 48),))
+    assert (m.id, m.length, m.fd, m.reserved) == (0x128, 48, True, ((38, 48),))
     phys = {"x": 0.1, "xdot": -0.2, "theta": 0.03, "thetadot": -0.4, "x_d": 1.0, "xdot_d": 0.5,
             "xddot_d": -0.25, "phi": 0.1745}
     raw = codec.quantise_inputs(phys)
@@ -252,12 +257,13 @@ def test_state_fd_is_one_48_byte_fd_frame(schema, tmp_path):
     assert len(frames) == 1 and frames[0][0] == 0x128 and len(frames[0][1]) == 48
     data = frames[0][1]
     order = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
-    assert struct.unpack_from("<8iHB", data) == (*(raw[k] for k in order), 2, 1)
-    assert data[35:] == bytes(13)
+    assert struct.unpack_from("<8iHB", data, 3) == (*(raw[k] for k in order), 2, 1)
+    assert data[38:] == bytes(10)
+    assert data[2] == 0      # E2E P05 counter of the first STATE_FD
     # the same bytes as the classic parts carry, in uprise_law_in_t order
     classic = codec.request_frames(raw, seq=2, cmd=1)
-    assert data[:32] == b"".join(d for _, d in classic[:4])
-    assert data[32:35] == classic[4][1][:3]
+    assert data[3:35] == b"".join(d for _, d in classic[:4])
+    assert data[35:38] == classic[4][1][2:5]
     back, seq, cmd = codec.parse_request(frames)
     assert back == raw and (seq, cmd) == (2, 1)
     with pytest.raises(UserError, match="40 bytes, expected 48"):
@@ -265,7 +271,8 @@ def test_state_fd_is_one_48_byte_fd_frame(schema, tmp_path):
     text = proto.render_c_header(schema, QF, tmp_path).read_text()
     for name in ["UPRISE_ID_STATE_FD 0x128u", "UPRISE_LEN_STATE_FD 48u", "UPRISE_LEN_TORQUE 8u",
                  "uprise_pack_state_fd(uint8_t d[48], int32_t x, int32_t xdot, int32_t theta, int32_t thetadot, "
-                 "int32_t x_d, int32_t xdot_d, int32_t xddot_d, int32_t phi, uint16_t seq, uint8_t cmd)",
+                 "int32_t x_d, int32_t xdot_d, int32_t xddot_d, int32_t phi, uint16_t seq, uint8_t cmd)".replace(
+                     "d[48], ", "d[48], uint16_t e2e_crc, uint8_t e2e_ctr, "),
                  "uprise_reserved_zero_state_fd(const uint8_t d[48])", "case UPRISE_ID_STATE_FD:"]:
         assert name in text, name
 
@@ -283,7 +290,8 @@ def test_state_fd_in_the_dbc(schema, tmp_path):
            "xddot_d": 9, "phi": -(1 << 26)}
     (_, data), = codec.request_frames(raw, seq=513, cmd=0, fd=True)
     got = dm.decode(data, decode_choices=False)
-    assert got == pytest.approx(codec.physical("STATE_FD", dict(raw, seq=513, cmd=0)), rel=0, abs=0)
+    hdr = {"e2e_crc": int.from_bytes(data[:2], "little"), "e2e_ctr": data[2]}
+    assert got == pytest.approx(codec.physical("STATE_FD", dict(raw, seq=513, cmd=0, **hdr)), rel=0, abs=0)
     assert got["theta"] == 0.5 and got["seq"] == 513
     assert dm.encode(got, scaling=True, strict=False) == data
 

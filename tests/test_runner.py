@@ -59,24 +59,25 @@ class FakeDevice(threading.Thread):
                     continue
                 self.commits += 1
                 step = vals["seq"] - 1
-                reply_id, reply = reference_reply(self.codec, self.ctl, parts, vals["seq"])
+                ctr = vals["e2e_ctr"] & 0x0F    # TORQUE echoes the request's E2E counter
+                reply_id, reply = reference_reply(self.codec, self.ctl, parts, ctr)
                 parts = {}
-                self.answer(step, vals["seq"], reply_id, reply)
+                self.answer(step, vals["seq"], reply_id, reply, ctr)
         finally:
             self.link.close()
 
-    def answer(self, step, seq, reply_id, reply):
+    def answer(self, step, seq, reply_id, reply, ctr):
         bad, m = step == BAD_STEP, self.mode
         if bad and m == "wrong":
             t = self.codec.unpack(reply_id, reply)
             t["tau"] += 1 << (self.codec.qformats["tau"] - 6)  # 1/64 N*m
-            reply = self.codec.pack("TORQUE", t)
+            reply = self.codec.protect("TORQUE", self.codec.pack("TORQUE", t))
         elif bad and m == "lsb":
             t = self.codec.unpack(reply_id, reply)
             t["tau"] += 1        # invisible to the float check, caught bit-exact
-            reply = self.codec.pack("TORQUE", t)
+            reply = self.codec.protect("TORQUE", self.codec.pack("TORQUE", t))
         elif bad and m == "stale":
-            self.link.send_frames([self.codec.torque_frame(seq - 1, 0)])
+            self.link.send_frames([self.codec.torque_frame(ctr - 1, 0)])
         elif bad and m == "late":
             time.sleep(0.15)
         elif m == "silent" and step >= BAD_STEP:
@@ -85,11 +86,11 @@ class FakeDevice(threading.Thread):
             self.link.send_frames([(reply_id, reply[:6]), (0x555, bytes(8))])
         elif bad and m == "false_timeout":   # says TIMEOUT although steps keep coming every ms
             self.link.send_frames([(0x131, self.codec.pack("STATUS", fault=3, mode=2, last_seq=seq,
-                                                           rx_frames=0, bad_frames=0))])
+                                                           bad_frames=0, counter=0))])
         elif bad and m == "fault":
-            reply = self.codec.pack("TORQUE", seq=seq, flags=0, fault=4, tau=0)
+            reply = self.codec.pack("TORQUE", flags=0, fault=4, tau=0, counter=ctr)
             self.link.send_frames([(0x131, self.codec.pack("STATUS", fault=4, mode=2, last_seq=seq,
-                                                           rx_frames=0, bad_frames=0))])
+                                                           bad_frames=0, counter=0))])
         self.link.send_frames([(reply_id, reply)])
 
 
@@ -122,7 +123,9 @@ def test_correct_device_passes_and_says_cffi_was_not_checked(tmp_path, capsys):
     assert "cffi law: NOT CHECKED" in cap.out
     assert rep["latency_ms"]["p50"] is not None
     lines = (tmp_path / "t.log").read_text().splitlines()
-    assert len(lines) == 40 * 6 and lines[4].split()[2].startswith("124#01000100")  # first COMMIT: seq 1, cmd 1
+    assert len(lines) == 40 * 6 and lines[4].split()[2].startswith("124#")
+    commit = bytes.fromhex(lines[4].split()[2][4:])
+    assert commit[1] == 0x50 and commit[2:5] == b"\x01\x00\x01"   # E2E counter 0, nibble 5; seq 1, cmd 1
 
 
 @pytest.mark.parametrize("mode, counter, extra", [

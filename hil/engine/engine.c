@@ -35,7 +35,11 @@
 
 static eng_run_t *g_run;        /* the run the serial decoder's upcalls report to */
 static serlink_t g_ser;         /* harness-side decoder state (its tx side is unused) */
-static int g_reply_seq = -1;    /* seq awaited, -1: none */
+static int g_reply_seq = -1;    /* E2E counter the awaited TORQUE echoes, -1: none */
+static int g_expect_ctr = -1;   /* the counter of the step's request (send_step) */
+static uint8_t g_ctr_commit;    /* E2E sender counters (hil.codec.Codec.next_counter) */
+static uint8_t g_ctr_fd;
+static int g_st_last[2];        /* E2E receiver state of STATUS, STATUS_E2E (-1: none yet) */
 static int g_is_socket;
 static int g_synced;            /* serial: a good packet has been decoded */         /* serial over TCP (QEMU): read() == 0 is EOF, not "no data" */
 static int g_got;               /* TORQUE(g_reply_seq) arrived */
@@ -106,16 +110,35 @@ static void log_frame(eng_run_t *r, uint32_t id, const uint8_t *data, uint8_t le
     r->frames_n++;
 }
 
-/* One frame from the device (CAN frame or serial record). */
+/* hil.codec.E2EReceiver: 1..max_delta ahead of the last accepted counter (the first: any). */
+static int status_fresh(int which, uint8_t ctr)
+{
+    if (ctr >= UPRISE_E2E_P11_COUNTER_MOD) {
+        return 0;
+    }
+    if (g_st_last[which] >= 0) {
+        unsigned delta = uprise_e2e_delta(ctr, (unsigned)g_st_last[which], UPRISE_E2E_P11_COUNTER_MOD);
+        if (delta == 0u || delta > UPRISE_E2E_MAX_DELTA_P11) {
+            return 0;
+        }
+    }
+    g_st_last[which] = ctr;
+    return 1;
+}
+
+/* One frame from the device (CAN frame or serial record). A reply failing its E2E check
+ * (data ID, CRC, STATUS counter) is a bad frame. */
 static void on_reply(eng_run_t *r, uint32_t id, const uint8_t *data, uint8_t len)
 {
     r->rx_frames++;
     log_frame(r, id, data, len, 1, eng_now());
-    if (id == UPRISE_ID_TORQUE && len == UPRISE_LEN_TORQUE) {
-        uint16_t seq;
-        uint8_t flags, fault;
+    uint8_t ctr = 0u;
+    if (id == UPRISE_ID_TORQUE && len == UPRISE_LEN_TORQUE
+            && uprise_e2e_check_torque(data, &ctr) == UPRISE_E2E_OK) {
+        uint8_t crc, ctr_byte, flags, fault;
         int32_t tau;
-        uprise_unpack_torque(data, &seq, &flags, &fault, &tau);
+        uprise_unpack_torque(data, &crc, &ctr_byte, &flags, &fault, &tau);
+        int32_t seq = ctr;
         if ((int)seq == g_reply_seq && !g_got) {
             g_got = 1;
             g_flags = flags;
@@ -125,12 +148,16 @@ static void on_reply(eng_run_t *r, uint32_t id, const uint8_t *data, uint8_t len
             r->stale++;
             event(r, EV_STALE_SEQ, seq, g_reply_seq);
         }
-    } else if (id == UPRISE_ID_STATUS && len == UPRISE_LEN_STATUS) {
-        uint8_t fault, mode;
-        uint16_t last_seq, rx, bad;
-        uprise_unpack_status(data, &fault, &mode, &last_seq, &rx, &bad);
+    } else if (id == UPRISE_ID_STATUS && len == UPRISE_LEN_STATUS
+               && uprise_e2e_check_status(data, &ctr) == UPRISE_E2E_OK && status_fresh(0, ctr)) {
+        uint8_t crc, ctr_byte, fault, mode;
+        uint16_t last_seq, bad;
+        uprise_unpack_status(data, &crc, &ctr_byte, &fault, &mode, &last_seq, &bad);
         r->status_frames++;
         event(r, EV_STATUS, (int32_t)fault | ((int32_t)mode << 8), last_seq);
+    } else if (id == UPRISE_ID_STATUS_E2E && len == UPRISE_LEN_STATUS_E2E
+               && uprise_e2e_check_status_e2e(data, &ctr) == UPRISE_E2E_OK && status_fresh(1, ctr)) {
+        /* the counts by class: in the log; the firmware tests read them */
     } else {
         r->bad_frames++;
         event(r, EV_BAD_FRAME, (int32_t)id, len);
@@ -209,7 +236,11 @@ static int send_step(eng_run_t *r, const int32_t *raw, uint16_t seq, uint8_t cmd
         f.can_id = UPRISE_ID_STATE_FD;
         f.len = UPRISE_LEN_STATE_FD;
         f.flags = CANFD_BRS;
-        uprise_pack_state_fd(f.data, raw[0], raw[1], raw[2], raw[3], raw[4], raw[5], raw[6], raw[7], seq, cmd);
+        uprise_pack_state_fd(f.data, 0u, 0u, raw[0], raw[1], raw[2], raw[3], raw[4], raw[5], raw[6], raw[7],
+                             seq, cmd);
+        g_ctr_fd = (uint8_t)(g_ctr_fd + 1u);
+        uprise_e2e_protect_state_fd(f.data, g_ctr_fd);
+        g_expect_ctr = g_reply_seq = (int)(g_ctr_fd % UPRISE_E2E_P11_COUNTER_MOD);
         log_frame(r, f.can_id, f.data, f.len, 0, t);
         r->tx_frames++;
         return write_all(r, &f, CANFD_MTU);
@@ -218,7 +249,14 @@ static int send_step(eng_run_t *r, const int32_t *raw, uint16_t seq, uint8_t cmd
     uprise_pack_state_th(d[1], raw[2], raw[3]);
     uprise_pack_ref_x(d[2], raw[4], raw[5]);
     uprise_pack_ref_a(d[3], raw[6], raw[7]);
-    uprise_pack_commit(d[4], seq, cmd);
+    uint8_t parts[UPRISE_E2E_PARTS_LEN];
+    for (int i = 0; i < 4; i++) {
+        memcpy(&parts[8 * i], d[i], UPRISE_FRAME_LEN);
+    }
+    uprise_pack_commit(d[4], 0u, 0u, seq, cmd, uprise_parts_crc(parts));
+    g_ctr_commit = (uint8_t)((g_ctr_commit + 1u) % UPRISE_E2E_P11_COUNTER_MOD);
+    uprise_e2e_protect_commit(d[4], g_ctr_commit);
+    g_expect_ctr = g_reply_seq = g_ctr_commit;
     for (int i = 0; i < MAX_REQ; i++) {
         log_frame(r, ids[i], d[i], UPRISE_FRAME_LEN, 0, t);
     }
@@ -369,6 +407,9 @@ int eng_run(eng_run_t *r)
         struct stat sb;
         serlink_init(&g_ser, 0);
         g_synced = 0;
+        g_ctr_commit = (uint8_t)(UPRISE_E2E_P11_COUNTER_MOD - 1u); /* the first frame sent has 0 */
+        g_ctr_fd = 0xFFu;
+        g_st_last[0] = g_st_last[1] = -1;
         g_is_socket = fstat(r->fd, &sb) == 0 && S_ISSOCK(sb.st_mode);
         r->t0 = eng_now();
         r->anchor = r->t0;
@@ -419,7 +460,6 @@ int eng_run(eng_run_t *r)
                 }
             }
             r->tr_sched[k] = sched - r->t0;
-            g_reply_seq = seq;
             g_got = 0;
             r->cur_send = eng_now();
             if (send_step(r, raw, seq, (uint8_t)(k == 0 ? r->first_cmd : 0)) != 0) {
@@ -429,7 +469,7 @@ int eng_run(eng_run_t *r)
             r->tr_send[k] = r->cur_send - r->t0;
             r->waiting = 1;
         }
-        g_reply_seq = seq; /* again after an interrupted wait */
+        g_reply_seq = g_expect_ctr; /* again after an interrupted wait */
         int w = wait_reply(r, r->cur_send + r->reply_timeout);
         if (w == -2) {
             return ENG_EINTR; /* resumes waiting for this very step */

@@ -9,12 +9,13 @@ from __future__ import annotations
 import collections
 import math
 
-from hil.codec import LAW_INPUTS, Codec
+from hil.codec import LAW_INPUTS, Codec, e2e_check, e2e_counter
 
 from . import Frame, Link
 
 
 def reference_reply(codec: Codec, controller, raw_inputs: dict, seq: int) -> Frame:
+    """``seq``: the request's E2E counter, echoed."""
     """TORQUE for one step: float law on the dequantised inputs, quantised, flags 0/SATURATED."""
     phys = codec.dequantise_inputs(raw_inputs)
     tau = float(controller.torque(*(phys[k] for k in LAW_INPUTS)))
@@ -37,18 +38,30 @@ class ReferenceLink(Link):
         self._out: collections.deque[Frame] = collections.deque()
 
     def _send(self, frames: list[Frame]) -> None:
-        commit = self.codec.ids["COMMIT"]
+        """Parts are held; COMMIT / STATE_FD must pass its E2E check (a failing one is
+        ignored, as the firmware does) and is answered echoing its counter."""
+        ends = (self.codec.ids["COMMIT"], self.codec.ids["STATE_FD"])
         for can_id, data in frames:
             vals = self.codec.unpack(can_id, data)
-            if can_id != commit:
+            if can_id not in ends:
                 self._parts[can_id] = vals
                 continue
+            m = self.codec.message(can_id)
+            if e2e_check(m, data) != "ok":
+                self._parts.clear()
+                continue
+            ctr = e2e_counter(m, data)
             raw = {k: v for part in self._parts.values() for k, v in part.items()}
             self._parts.clear()
+            if can_id == ends[1]:
+                raw = {k: vals[k] for k in LAW_INPUTS}
+            elif all(k in raw for k in LAW_INPUTS) and self.codec.parts_crc(raw) != vals["parts_crc"]:
+                self._out.append(self.codec.torque_frame(ctr, 0, fault=10))  # E2E_CRC
+                continue
             if any(k not in raw for k in LAW_INPUTS):
-                self._out.append(self.codec.torque_frame(vals["seq"], 0, fault=2))  # INCOMPLETE
+                self._out.append(self.codec.torque_frame(ctr, 0, fault=2))  # INCOMPLETE
             else:
-                self._out.append(reference_reply(self.codec, self.controller, raw, vals["seq"]))
+                self._out.append(reference_reply(self.codec, self.controller, raw, ctr))
 
     def _recv(self, timeout: float | None) -> Frame | None:
         return self._out.popleft() if self._out else None
