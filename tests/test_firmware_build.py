@@ -135,7 +135,7 @@ def torque(rd):
 
 
 def status_with(rd, fault, timeout_s=2.0):
-    return unpack_status(rd.until(lambda r: r[0] == ID_STATUS and r[1][0] == fault, timeout_s)[-1][1])
+    return unpack_status(rd.until(lambda r: r[0] == ID_STATUS and r[1][2] == fault, timeout_s)[-1][1])
 
 
 ZERO = (0,) * 8
@@ -150,7 +150,7 @@ def test_host_step_and_fault_paths(host, law_dir):
     # bad CRC: dropped whole, STATUS announces BAD_FRAME, next valid step clears it
     port.write(packet(step_records(2, ZERO), corrupt_crc=True))
     st = status_with(rd, FAULT["BAD_FRAME"])
-    assert st[1] == 2 and st[4] >= 1  # mode FAULT, bad_frames counted
+    assert st[1] == 2 and st[3] >= 1  # mode FAULT, bad_frames counted
     port.write(packet(step_records(3, ZERO)))
     assert torque(rd)[2] == FAULT["NONE"]
 
@@ -348,3 +348,62 @@ def test_dut_host_bad_link_is_refused_before_start(host_exe, link):
     with pytest.raises(UserError, match="bad host DUT link"):
         dut.start(link)
     assert dut.proc is None
+
+
+# ---------------------------------------------------------------- end-to-end protection
+
+def _status_e2e(rd, timeout_s=2.0):
+    from test_firmware_proto import ID_STATUS_E2E, unpack_status_e2e
+
+    return unpack_status_e2e(rd.until(lambda r: r[0] == ID_STATUS_E2E, timeout_s)[-1][1])
+
+
+def test_e2e_rejects_each_class_and_counts_it(host):
+    """Wrong CRC, wrong data ID, a repeated and an out-of-window counter, and parts that do not
+    match COMMIT.parts_crc: no torque from any of them, each reported with its own fault code
+    in STATUS and counted by class in STATUS_E2E; the next fresh step runs normally."""
+    from test_firmware_proto import ID_COMMIT, commit
+
+    port, rd = host
+    parts = step_records(0, ZERO)[:-1]
+
+    def good(seq, ctr):
+        port.write(packet(step_records(seq, ZERO, cmd=1 if seq == 1 else 0, ctr=ctr)))
+        assert torque(rd)[0:3] == (seq, 0, FAULT["NONE"])
+
+    def rejected(frame, fault):
+        port.write(packet(parts + [(ID_COMMIT, frame)]))
+        st = status_with(rd, fault)
+        assert st[0] == fault and st[2] == seq_before[0]           # last_seq: nothing accepted
+
+    seq_before = [1]
+    good(1, 0)
+    flipped = bytearray(commit(2, ctr=1))
+    flipped[3] ^= 0x01                                             # one bit of seq: the CRC-8 catches it
+    rejected(bytes(flipped), FAULT["E2E_CRC"])
+    good(2, 1)
+    seq_before[0] = 2
+    rejected(commit(3, ctr=2, data_id=0x724), FAULT["E2E_DATA_ID"])  # a foreign sender
+    good(3, 2)
+    seq_before[0] = 3
+    rejected(commit(4, ctr=2), FAULT["E2E_COUNTER"])                # the counter repeated: a replay
+    good(4, 3)
+    seq_before[0] = 4
+    rejected(commit(5, ctr=3 + 8), FAULT["E2E_COUNTER"])            # 8 ahead > max_delta 7
+    good(5, 4)
+    port.write(packet(parts + [(ID_COMMIT, commit(6, ctr=5, state=(1,) + ZERO[1:]))]))  # parts != parts_crc
+    assert torque(rd)[0:4] == (6, 0, FAULT["E2E_CRC"], 0)
+    good(7, 6)
+    rx, crc_err, id_err, ctr_err = _status_e2e(rd, 3.0)             # follows each STATUS
+    assert (crc_err, id_err, ctr_err) == (2, 1, 2), (rx, crc_err, id_err, ctr_err)
+
+
+def test_torque_and_status_carry_e2e(host):
+    """Every reply passes the autosar-e2e check with its data ID (unpack_* assert it)."""
+    port, rd = host
+    for k in range(1, 20):
+        port.write(packet(step_records(k, ZERO, cmd=1 if k == 1 else 0)))
+        t = rd.until(lambda r: r[0] == ID_TORQUE)[-1][1]
+        assert unpack_torque(t)[0] == k                  # a good E2E and the echoed counter
+    st = unpack_status(rd.until(lambda r: r[0] == ID_STATUS, 3.0)[-1][1])   # the periodic (or TIMEOUT) one
+    assert st[2] == 19

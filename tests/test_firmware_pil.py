@@ -11,7 +11,7 @@ import pytest
 import serial
 
 from test_firmware_proto import (FAULT, ID_STATUS, PacketReader, law_define, law_dir_or_skip, make_script,
-                                 packet, run_script, step_records, unpack_status)
+                                 packet, run_script, step_records, unpack_status, unpack_torque)
 
 from codegen import firmware
 
@@ -108,16 +108,16 @@ def test_pil_fault_paths(qemu, law_dir, pil_runs):
     zero = (0,) * 8
 
     def torque_for(seq):
-        return [r for r in rd.until(lambda r: r[0] == 0x130 and r[1][0] == (seq & 0xFF), 2.0) if r[0] == 0x130][-1]
+        return [r for r in rd.until(lambda r: r[0] == 0x130 and unpack_torque(r[1])[0] == seq, 2.0) if r[0] == 0x130][-1]
 
     # one write: the bad packet lands well inside the timeout after the good step
     port.write(packet(step_records(100, zero, cmd=1)) + packet(step_records(101, zero), corrupt_crc=True))
     assert torque_for(100)[1][3] == FAULT["NONE"]
-    st = [unpack_status(d) for rid, d in rd.until(lambda r: r[0] == ID_STATUS and r[1][0] == FAULT["BAD_FRAME"])
+    st = [unpack_status(d) for rid, d in rd.until(lambda r: r[0] == ID_STATUS and r[1][2] == FAULT["BAD_FRAME"])
           if rid == ID_STATUS][-1]
     assert st[0] == FAULT["BAD_FRAME"] and st[1] == 2
     # silence: TIMEOUT announced, torque command is zero (guest time runs slower than host time)
-    st = [unpack_status(d) for rid, d in rd.until(lambda r: r[0] == ID_STATUS and r[1][0] == FAULT["TIMEOUT"], 3.0)
+    st = [unpack_status(d) for rid, d in rd.until(lambda r: r[0] == ID_STATUS and r[1][2] == FAULT["TIMEOUT"], 3.0)
           if rid == ID_STATUS][-1]
     assert st[0] == FAULT["TIMEOUT"] and st[2] == 100
     # fall latches across a valid step, reset clears it

@@ -15,7 +15,8 @@ import pytest
 ID_STATE_X, ID_STATE_TH, ID_REF_X, ID_REF_A, ID_COMMIT = 0x120, 0x121, 0x122, 0x123, 0x124
 ID_TORQUE, ID_STATUS = 0x130, 0x131
 FAULT = dict(NONE=0, BAD_FRAME=1, INCOMPLETE=2, TIMEOUT=3, FALL=4, ENVELOPE=5, OVERFLOW=6,
-             WATCHDOG=7, HARDFAULT=8, SEQUENCE=9)
+             WATCHDOG=7, HARDFAULT=8, SEQUENCE=9, E2E_CRC=10, E2E_DATA_ID=11, E2E_COUNTER=12)
+ID_STATUS_E2E = 0x132
 
 
 def crc16(data: bytes) -> int:
@@ -77,20 +78,72 @@ def parse_packet(wire: bytes):
     return recs
 
 
-def step_records(seq, state, cmd=0, parts=(0, 1, 2, 3)):
+# E2E (docs/protocol.md): AUTOSAR profile 11 on the classic frames, through the autosar-e2e
+# package (a second implementation besides the firmware's generated C).
+E2E_ID = dict(COMMIT=0x524, STATE_FD=0x528, TORQUE=0x530, STATUS=0x531, STATUS_E2E=0x532)
+PARTS_DATA_ID = 0x520
+_next_ctr = [0]
+CTR_SEQ: dict = {}   # E2E counter of a COMMIT -> its seq (TORQUE echoes the counter)
+
+
+def p11(data: bytes, data_id: int, ctr: int) -> bytes:
+    from e2e import p11 as e2e_p11
+
+    buf = bytearray(data)
+    buf[1] = ctr % 15
+    e2e_p11.e2e_p11_protect(buf, data_id, data_id_mode=e2e_p11.E2E_P11_DATAID_NIBBLE, increment_counter=False)
+    return bytes(buf)
+
+
+def p11_ok(data: bytes, data_id: int) -> bool:
+    from e2e import p11 as e2e_p11
+
+    return (data[1] >> 4) == (data_id >> 8) & 0xF and e2e_p11.e2e_p11_check(
+        bytearray(data), data_id, data_id_mode=e2e_p11.E2E_P11_DATAID_NIBBLE)
+
+
+def parts_crc(state) -> int:
+    from e2e.crc import calculate_crc16
+
+    return calculate_crc16(struct.pack("<8i", *state) + struct.pack("<H", PARTS_DATA_ID))
+
+
+def next_ctr() -> int:
+    _next_ctr[0] = (_next_ctr[0] + 1) % 15
+    return _next_ctr[0]
+
+
+def commit(seq, cmd=0, state=(0,) * 8, ctr=None, data_id=E2E_ID["COMMIT"]):
+    """An E2E-protected COMMIT; ``ctr`` None takes the next counter."""
+    ctr = next_ctr() if ctr is None else ctr
+    CTR_SEQ[ctr] = seq & 0xFFFF
+    d = struct.pack("<2xHBHx", seq & 0xFFFF, cmd, parts_crc(state))
+    return p11(d, data_id, ctr)
+
+
+def step_records(seq, state, cmd=0, parts=(0, 1, 2, 3), ctr=None):
     """state = (x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi) raw int32s."""
     ids = (ID_STATE_X, ID_STATE_TH, ID_REF_X, ID_REF_A)
     recs = [(ids[k], struct.pack("<ii", state[2 * k], state[2 * k + 1])) for k in parts]
-    recs.append((ID_COMMIT, struct.pack("<HBB4x", seq & 0xFFFF, cmd, 0)))
+    recs.append((ID_COMMIT, commit(seq, cmd, state, ctr)))
     return recs
 
 
 def unpack_torque(d):
-    return struct.unpack("<HBBi", d)  # seq, flags, fault, tau
+    """(seq, flags, fault, tau); seq from the echoed E2E counter, None for a bad E2E."""
+    if not p11_ok(d, E2E_ID["TORQUE"]):
+        return (None,) + struct.unpack_from("<BBi", d, 2)
+    return (CTR_SEQ.get(d[1] & 0x0F),) + struct.unpack_from("<BBi", d, 2)
 
 
 def unpack_status(d):
-    return struct.unpack("<BBHHH", d)  # fault, mode, last_seq, rx_frames, bad_frames
+    assert p11_ok(d, E2E_ID["STATUS"]), d.hex()
+    return struct.unpack_from("<BBHH", d, 2)  # fault, mode, last_seq, bad_frames
+
+
+def unpack_status_e2e(d):
+    assert p11_ok(d, E2E_ID["STATUS_E2E"]), d.hex()
+    return struct.unpack_from("<HHBB", d, 2)  # rx_frames, crc_errors, data_id_errors, counter_errors
 
 
 class PacketReader:
@@ -222,6 +275,8 @@ def run_script(port, script, window=3, timeout_s=5.0):
                     got = True
                 elif rid == ID_STATUS:
                     statuses.append(unpack_status(d))
+                elif rid == ID_STATUS_E2E:
+                    unpack_status_e2e(d)
         if got:
             last = time.monotonic()
         elif time.monotonic() - last > timeout_s:
