@@ -12,7 +12,8 @@ import time
 
 import pytest
 
-from test_firmware_proto import FAULT, ID_COMMIT, ID_STATE_TH, ID_STATE_X, ID_STATUS, ID_TORQUE, law_dir_or_skip
+from test_firmware_proto import (CTR_SEQ, E2E_ID, FAULT, ID_COMMIT, ID_STATE_TH, ID_STATE_X, ID_STATUS, ID_TORQUE,
+                                 commit, law_dir_or_skip, p11_ok, unpack_status)
 
 from codegen import firmware
 from hil import dut_host
@@ -23,9 +24,20 @@ ID_STATE_FD = 0x128
 STATE = (1000, -2000, 1 << 24, -(1 << 20), 5000, 300, -700, 1 << 22)  # raw, well inside the envelope
 
 
+_fd_ctr = [255]
+FD_CTR_SEQ: dict = {}   # STATE_FD E2E counter modulo 15 (what TORQUE echoes) -> seq
+
+
 def state_fd(seq, state=STATE, cmd=0, reserved=b"", length=48):
-    d = struct.pack("<8iHB", *state, seq & 0xFFFF, cmd) + (reserved or bytes(13))
-    return (d + bytes(64))[:length]
+    """An E2E P05-protected STATE_FD (autosar-e2e), then cut or padded to ``length``."""
+    from e2e import p05
+
+    _fd_ctr[0] = (_fd_ctr[0] + 1) & 0xFF
+    FD_CTR_SEQ[_fd_ctr[0] % 15] = seq & 0xFFFF
+    d = bytearray(struct.pack("<3x8iHB", *state, seq & 0xFFFF, cmd) + (reserved or bytes(10)))
+    d[2] = _fd_ctr[0]
+    p05.e2e_p05_protect(d, E2E_ID["STATE_FD"], increment_counter=False)
+    return (bytes(d) + bytes(64))[:length]
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +71,7 @@ class Dut:
 
     def __init__(self, exe, fd=True):
         self.bus = _bus()
+        self.last_fd = False
         self.dut = dut_host.HostDut(exe)
         self.info = self.dut.start("socketcan:vcan0", fd=fd)
         self.drain(0.05)
@@ -71,6 +84,7 @@ class Dut:
         import can
 
         is_fd = len(data) > 8 if fd is None else fd
+        self.last_fd = can_id == ID_STATE_FD
         self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False,
                                   is_fd=is_fd, bitrate_switch=is_fd))
 
@@ -101,17 +115,21 @@ class Dut:
                 break
             assert not m.is_fd and len(m.data) == 8, m  # replies are classic 8-byte frames
             if m.arbitration_id == ID_STATUS:
-                statuses.append(struct.unpack("<BBHHH", m.data))
-            elif struct.unpack_from("<H", m.data)[0] == seq:
-                return struct.unpack("<HBBi", m.data), statuses
+                statuses.append(unpack_status(bytes(m.data)))
+                continue
+            assert p11_ok(bytes(m.data), E2E_ID["TORQUE"]), m
+            ctr = m.data[1] & 0x0F                  # the request's counter, echoed
+            if (FD_CTR_SEQ if self.last_fd else CTR_SEQ).get(ctr) == seq:
+                return (seq,) + struct.unpack_from("<BBi", m.data, 2), statuses
         raise AssertionError(f"no TORQUE seq {seq}; statuses {statuses}")
 
-    def status_after_bad(self, timeout=0.5):
-        """After a frame that must be rejected: no TORQUE, and a STATUS with fault BAD_FRAME."""
+    def status_after_bad(self, timeout=0.5, fault="BAD_FRAME"):
+        """After a frame that must be rejected: no TORQUE, and a STATUS with that fault."""
         got = self.drain(timeout)
         assert [m for m in got if m.arbitration_id == ID_TORQUE] == [], got
-        st = [struct.unpack("<BBHHH", m.data) for m in got if m.arbitration_id == ID_STATUS]
-        assert st and st[0][0] == FAULT["BAD_FRAME"], st
+        st = [s for s in (unpack_status(bytes(m.data)) for m in got if m.arbitration_id == ID_STATUS)
+              if s[0] != FAULT["NONE"]]        # (a NONE may still announce the step before)
+        assert st and st[0][0] == FAULT[fault], st
         return st[0]
 
 
@@ -139,8 +157,8 @@ def test_state_fd_step_is_bit_exact_and_echoes_seq(dut, claw):
     ("length 40 (no FD length: a raw canfd_frame)", state_fd(5, length=40)),
     ("length 32", state_fd(5, length=32)),
     ("length 64", state_fd(5, length=64)),
-    ("reserved byte 35 != 0", state_fd(5, reserved=b"\x01" + bytes(12))),
-    ("reserved byte 47 != 0", state_fd(5, reserved=bytes(12) + b"\x80")),
+    ("reserved byte 38 != 0", state_fd(5, reserved=b"\x01" + bytes(9))),
+    ("reserved byte 47 != 0", state_fd(5, reserved=bytes(9) + b"\x80")),
     ("cmd 7", state_fd(5, cmd=7)),
 ], ids=lambda v: v if isinstance(v, str) else "")
 def test_bad_state_fd_is_bad_frame_without_torque(dut, what, data):
@@ -152,7 +170,7 @@ def test_bad_state_fd_is_bad_frame_without_torque(dut, what, data):
         dut.send_raw_fd(ID_STATE_FD, data)
     else:
         dut.send(ID_STATE_FD, data, fd=True)
-    fault, mode, last_seq, rx, bad = dut.status_after_bad()
+    fault, mode, last_seq, bad = dut.status_after_bad()
     assert bad >= 1 and last_seq == 4, what
     # the next good step runs and clears the transient fault
     dut.send(ID_STATE_FD, state_fd(6))
@@ -184,9 +202,9 @@ def test_state_fd_discards_half_assembled_classic_step(dut):
     dut.send(ID_STATE_FD, state_fd(2))
     (seq, _, fault, _), statuses = dut.torque(2)
     assert (seq, fault) == (2, FAULT["NONE"])  # the FD step itself is complete and runs
-    assert statuses and statuses[0][0] == FAULT["BAD_FRAME"] and statuses[0][4] == 1  # the discard, counted
+    assert statuses and statuses[0][0] == FAULT["BAD_FRAME"] and statuses[0][3] == 1  # the discard, counted
     # the two classic parts are gone: a COMMIT now has nothing to commit
-    dut.send(ID_COMMIT, struct.pack("<HBB4x", 3, 0, 0))
+    dut.send(ID_COMMIT, commit(3))
     (seq, _, fault, tau), _ = dut.torque(3)
     assert (seq, fault, tau) == (3, FAULT["INCOMPLETE"], 0)
 
@@ -218,3 +236,31 @@ def test_without_fd_the_host_port_ignores_state_fd(exe):
         assert (seq, fault) == (2, FAULT["NONE"])
     finally:
         d.close()
+
+
+def test_state_fd_e2e_rejections(dut):
+    """P05 on STATE_FD: one flipped bit (CRC), the frame sent twice (counter repeated) and a
+    counter 17 ahead (> max_delta 16) get no TORQUE, each with its STATUS fault."""
+    dut.send(ID_STATE_FD, state_fd(1, cmd=1))
+    dut.torque(1)
+    good = bytearray(state_fd(2))
+    bad = bytearray(good)
+    bad[20] ^= 0x04
+    dut.send(ID_STATE_FD, bytes(bad))
+    dut.status_after_bad(fault="E2E_CRC")
+    dut.send(ID_STATE_FD, bytes(good))
+    (seq, _, fault, _), _ = dut.torque(2)
+    assert (seq, fault) == (2, FAULT["NONE"])
+    dut.send(ID_STATE_FD, bytes(good))                          # a replay of that very frame
+    dut.status_after_bad(fault="E2E_COUNTER")
+    for _ in range(16):
+        skipped = state_fd(3)                                   # counters never sent
+    assert skipped
+    dut.send(ID_STATE_FD, state_fd(3))                          # 17 ahead of the last accepted
+    got = dut.drain(0.1)
+    assert [m for m in got if m.arbitration_id == ID_TORQUE] == [], got
+    for _ in range(10):
+        state_fd(0)
+    dut.send(ID_STATE_FD, state_fd(4, cmd=1))                   # RESET resynchronises
+    (seq, _, fault, _), _ = dut.torque(4)
+    assert (seq, fault) == (4, FAULT["NONE"])
