@@ -62,8 +62,9 @@ def e2e_counter(m: Message, data: bytes) -> int:
 
 
 class E2EReceiver:
-    """The receiver's counter window per message (like the firmware's): "ok", "repeated"
-    (delta 0) or "window" (delta beyond max_delta, or the invalid P11 counter 15)."""
+    """The harness's counter window per reply message: "ok", "repeated" (delta 0) or "window"
+    (delta beyond max_delta, or the invalid P11 counter 15). As AUTOSAR's P11 check does, a
+    CRC-valid frame's counter is stored even when out of window (a jump is reported once)."""
 
     def __init__(self, schema: Schema):
         self.max_delta = {"P11": schema.e2e["max_delta_p11"], "P05": schema.e2e["max_delta_p05"]}
@@ -79,6 +80,7 @@ class E2EReceiver:
             if delta == 0:
                 return "repeated"
             if delta > self.max_delta[m.e2e_profile]:
+                self.last[m.id] = counter
                 return "window"
         self.last[m.id] = counter
         return "ok"
@@ -278,6 +280,8 @@ class Codec:
         if why != "ok":
             raise UserError(f"{m.name}: wrong E2E {'CRC' if why == 'crc' else 'data ID'}")
         ctr = e2e_counter(m, data)
+        if kind is Status and vals["mode"] == self.schema.enums["mode"]["IDLE"]:
+            self.rx.last.clear()           # a device announcing its boot restarts its counters
         if kind is not Torque:
             fresh = self.rx.check(m, ctr)
             if fresh != "ok":

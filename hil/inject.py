@@ -41,7 +41,7 @@ from host.errors import UserError
 EXPECTED = {
     "drop": "a part lost: TORQUE fault INCOMPLETE, tau 0; COMMIT lost: no TORQUE; next step normal",
     "duplicate": "a part twice: normal TORQUE; COMMIT or STATE_FD twice: one normal TORQUE, the repeat is a "
-                 "replay (same seq): ignored, no second TORQUE, STATUS SEQUENCE; next step normal",
+                 "replay (same E2E counter): ignored, no second TORQUE, STATUS E2E_COUNTER; next step normal",
     "reorder": "COMMIT still last: normal TORQUE; COMMIT before a part: TORQUE INCOMPLETE, tau 0; next step normal",
     "corrupt": "packet rejected whole (CRC/COBS): no TORQUE, STATUS BAD_FRAME with bad_frames counted (while a "
                "TIMEOUT is current: TIMEOUT stays, the packet is counted in a later STATUS); next step normal",
@@ -159,6 +159,15 @@ class Fault:
     ok: bool | None = None
 
 
+@dataclass(frozen=True)
+class SeqTorque:
+    """A TORQUE with the seq of the request whose E2E counter it echoes."""
+    seq: int
+    flags: int
+    fault: int
+    tau: int
+
+
 @dataclass
 class Seen:
     """Replies received while a step was current."""
@@ -202,6 +211,7 @@ class InjectingLink(Link):
         self._paused_for = -1                                 # the step whose pause is done
         self._commit = codec.ids["COMMIT"]
         self._fd_id = codec.ids[REQUEST_MESSAGE_FD]
+        self._ctr_seq: dict[int, int] = {}           # E2E counter TORQUE echoes -> the step's seq
         self._fault_code = codec.schema.enums["fault"]
         self._check_plan()
 
@@ -253,6 +263,7 @@ class InjectingLink(Link):
     def _send(self, frames: list[Frame]) -> None:
         k = self.step = self.step + 1
         self._no_reply_until = None
+        self._ctr_seq[self.codec.reply_counter(frames)] = (k + 1) & 0xFFFF
         if k in self.reset_at:
             frames = [self._with_cmd(f, 1) for f in frames]
         it = self._planned if self._planned_for == k else self._draw(k)
@@ -350,7 +361,7 @@ class InjectingLink(Link):
         self.inner.send_frames(frames)
 
     def _state_fault(self, k, frames, cls: str, field_name: str, raw: int, expect: str, detail: str):
-        out = [self._with_field(f, field_name, raw) for f in frames]
+        out = self._reseal([self._with_field(f, field_name, raw) for f in frames])
         # |theta| beyond THETA_FALL (INT32_MIN is) latches FALL: the firmware checks the fall first
         fall = field_name == "theta"
         self._add(k, cls, expect + ("_fall" if fall else ""), detail, block=LATCH_STEPS + 1)
@@ -398,12 +409,25 @@ class InjectingLink(Link):
         self._expect_no_reply()
 
     def _with_field(self, frame: Frame, name: str, raw: int) -> Frame:
+        """The frame with one field changed at its source: its E2E header is recomputed."""
         can_id, data = frame
         vals = self.codec.unpack(can_id, data)
         if name not in vals:
             return frame
         vals[name] = raw
-        return can_id, self.codec.pack(can_id, vals)
+        out = self.codec.pack(can_id, vals)
+        return can_id, (self.codec.protect(can_id, out) if self.codec.message(can_id).e2e_profile else out)
+
+    def _reseal(self, frames: list[Frame]) -> list[Frame]:
+        """COMMIT.parts_crc over the (changed) parts, as a sender that measured them would send."""
+        if frames[-1][0] != self._commit:
+            return frames
+        raw = {}
+        for can_id, data in frames[:-1]:
+            raw.update(self.codec.unpack(can_id, data))
+        if any(k not in raw for k in LAW_INPUTS):
+            return frames
+        return frames[:-1] + [self._with_field(frames[-1], "parts_crc", self.codec.parts_crc(raw))]
 
     def _with_cmd(self, frame: Frame, cmd: int) -> Frame:
         if frame[0] not in (self._commit, self._fd_id):
@@ -425,6 +449,7 @@ class InjectingLink(Link):
             except UserError:
                 msg = None                 # the runner counts it as a bad frame
             if isinstance(msg, Torque):
+                msg = SeqTorque(self._ctr_seq.get(msg.ctr, -1), msg.flags, msg.fault, msg.tau)
                 self.seen[max(self.step, 0)].torques.append(msg)
                 if self._pause_after is not None and msg.seq == (self.step + 1) & 0xFFFF:
                     # the last TORQUE before a planned pause: make the pause now (see _send)
@@ -519,9 +544,9 @@ class Checker:
             in_timeout = any(s.fault == F["TIMEOUT"] for s in self._statuses(max(0, k - 2), k + 1))
             later = [s.bad_frames for j in range(k, self.n + 1) for s in self.l.seen.get(j, Seen()).statuses]
             return not ts and in_timeout and any(((c - before) & 0xFFFF) >= 1 for c in later)
-        if f.expect in ("dup_commit", "dup_fd"):   # the repeat is a replay: the seq window ignores it
+        if f.expect in ("dup_commit", "dup_fd"):   # the repeat is a replay: the E2E counter check ignores it
             return (self._one_normal(k)
-                    and any(s.fault == F["SEQUENCE"] and s.last_seq == self.seq(k) for s in self._statuses(k, k + 1)))
+                    and any(s.fault == F["E2E_COUNTER"] and s.last_seq == self.seq(k) for s in self._statuses(k, k + 1)))
         code = F["FALL"] if f.expect.endswith("_fall") else F["ENVELOPE"]
         if f.expect.startswith(("latch_envelope", "latch_rejected")):
             want = 0x2 | (0x4 if f.expect.startswith("latch_rejected") else 0)

@@ -245,8 +245,8 @@ def test_corrupt_while_a_timeout_is_current_is_judged_by_the_counter(later_count
     """A pause on our side left the device in TIMEOUT; a corrupted packet then does not change the
     reported fault (garbage does not mask TIMEOUT), it is only counted: the verdict follows the counter,
     not the load that caused the TIMEOUT."""
-    from hil.codec import Status, Torque
-    from hil.inject import Fault
+    from hil.codec import Status
+    from hil.inject import Fault, SeqTorque as Torque
 
     lk, codec = _checker_link()
     F = codec.schema.enums["fault"]
@@ -254,8 +254,8 @@ def test_corrupt_while_a_timeout_is_current_is_judged_by_the_counter(later_count
     lk.faults, lk.expect = [f], {5: f}
     for k in range(5):
         lk.seen[k].torques.append(Torque(seq=k + 1, flags=0, fault=0, tau=1))
-    lk.seen[4].statuses.append(Status(fault=F["TIMEOUT"], mode=2, last_seq=5, rx_frames=20, bad_frames=3))
+    lk.seen[4].statuses.append(Status(ctr=0, fault=F["TIMEOUT"], mode=2, last_seq=5, bad_frames=3))
     lk.seen[6].torques.append(Torque(seq=7, flags=0, fault=0, tau=1))
-    lk.seen[6].statuses.append(Status(fault=F["NONE"], mode=1, last_seq=7, rx_frames=30, bad_frames=later_count))
+    lk.seen[6].statuses.append(Status(ctr=1, fault=F["NONE"], mode=1, last_seq=7, bad_frames=later_count))
     faults, unexplained = lk.evaluate(7)
     assert faults[0].ok is ok and unexplained == []

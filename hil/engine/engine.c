@@ -118,11 +118,24 @@ static int status_fresh(int which, uint8_t ctr)
     }
     if (g_st_last[which] >= 0) {
         unsigned delta = uprise_e2e_delta(ctr, (unsigned)g_st_last[which], UPRISE_E2E_P11_COUNTER_MOD);
-        if (delta == 0u || delta > UPRISE_E2E_MAX_DELTA_P11) {
+        if (delta == 0u) {
+            return 0;
+        }
+        if (delta > UPRISE_E2E_MAX_DELTA_P11) {
+            g_st_last[which] = ctr; /* a jump is reported once (AUTOSAR P11 stores the counter) */
             return 0;
         }
     }
     g_st_last[which] = ctr;
+    return 1;
+}
+
+/* A STATUS with mode IDLE announces a (re)booted device: its counters restart (always 1). */
+static int status_boot(const uint8_t *data)
+{
+    if (data[3] == UPRISE_MODE_IDLE) {
+        g_st_last[0] = g_st_last[1] = -1;
+    }
     return 1;
 }
 
@@ -149,7 +162,8 @@ static void on_reply(eng_run_t *r, uint32_t id, const uint8_t *data, uint8_t len
             event(r, EV_STALE_SEQ, seq, g_reply_seq);
         }
     } else if (id == UPRISE_ID_STATUS && len == UPRISE_LEN_STATUS
-               && uprise_e2e_check_status(data, &ctr) == UPRISE_E2E_OK && status_fresh(0, ctr)) {
+               && uprise_e2e_check_status(data, &ctr) == UPRISE_E2E_OK && status_boot(data)
+               && status_fresh(0, ctr)) {
         uint8_t crc, ctr_byte, fault, mode;
         uint16_t last_seq, bad;
         uprise_unpack_status(data, &crc, &ctr_byte, &fault, &mode, &last_seq, &bad);
