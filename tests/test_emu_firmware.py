@@ -168,16 +168,18 @@ class CanHost:
     def step(self, seq, theta=0, cmd=0, timeout=REPLY_TIMEOUT_S):
         raw = dict.fromkeys(LAW_INPUTS, 0)
         raw["theta"] = theta
-        self.send(self.codec.request_frames(raw, seq, cmd=cmd))
-        return self.reply(seq, timeout)
+        frames = self.codec.request_frames(raw, seq, cmd=cmd)
+        self.send(frames)
+        return self.reply(self.codec.reply_counter(frames), timeout)
 
-    def reply(self, seq, timeout=REPLY_TIMEOUT_S):
+    def reply(self, ctr, timeout=REPLY_TIMEOUT_S):
+        """The TORQUE echoing E2E counter ``ctr``."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             msg = self.bus.recv(0.05)
             if msg is not None and msg.arbitration_id == self.codec.ids["TORQUE"]:
                 t = self.codec.decode_reply(msg.arbitration_id, bytes(msg.data))
-                if t.seq == seq:
+                if t.ctr == ctr:
                     return t
         return None
 

@@ -133,7 +133,9 @@ def test_hil_run_cli_can_fd_with_readable_log(law_dir, tmp_path):
     db = cantools.database.load_file(os.path.join(str(law_dir), "uprise.dbc"))
     first = db.decode_message(0x128, bytes(req[0].data))
     assert first["seq"] == 1 and str(first["cmd"]) == "RESET"
-    assert [db.decode_message(0x130, bytes(m.data))["seq"] for m in tq] == list(range(1, 201))
+    # TORQUE echoes the E2E counter of its STATE_FD (P05, 0..255) modulo 15 (P11)
+    assert [db.decode_message(0x130, bytes(m.data))["e2e_ctr"] & 0x0F for m in tq] == [k % 15 for k in range(200)]
+    assert [db.decode_message(0x128, bytes(m.data))["e2e_ctr"] for m in req] == list(range(200))
 
 
 @pytest.mark.qemu

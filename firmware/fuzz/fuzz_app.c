@@ -1,6 +1,8 @@
 /* The application's frame handling (the CAN path: any id, any length up to 64, STATE_FD)
  * and its tick: an op stream, every reply and the drive torque checked by the shadow model.
- * Ids are drawn mostly from the protocol's own so that valid steps happen often. */
+ * Ids are drawn mostly from the protocol's own so that valid steps happen often; with op bit 3
+ * on a right-length COMMIT / STATE_FD gets a valid E2E header (the counter is the fuzzer's) and
+ * COMMIT.parts_crc over the last parts delivered, so authentic steps are reached too. */
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -14,6 +16,8 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
     static const uint32_t ids[8] = {UPRISE_ID_STATE_X, UPRISE_ID_STATE_TH, UPRISE_ID_REF_X, UPRISE_ID_REF_A,
                                     UPRISE_ID_COMMIT, UPRISE_ID_STATE_FD, UPRISE_ID_TORQUE, 0u};
     size_t i = 0;
+    uint8_t parts[UPRISE_E2E_PARTS_LEN];
+    memset(parts, 0, sizeof parts);
     shadow_reset();
     while (i < size) {
         uint8_t op = data[i++];
@@ -28,7 +32,9 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
             i += 2;
         }
         uint8_t len;
-        if ((op & 0x38u) == 0u) {             /* mostly the right length */
+        int protect = 0;
+        if ((op & 0x30u) == 0u) {             /* mostly the right length */
+            protect = (op & 0x08u) != 0u;
             len = id == UPRISE_ID_STATE_FD ? 48u : 8u;
         } else {
             if (i >= size) break;
@@ -39,6 +45,17 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         size_t take = size - i < len ? size - i : len;
         memcpy(buf, data + i, take);
         i += take;
+        if (id >= UPRISE_ID_STATE_X && id <= UPRISE_ID_REF_A && len == 8u) {
+            memcpy(&parts[8u * (id - UPRISE_ID_STATE_X)], buf, 8u);
+        }
+        if (protect && id == UPRISE_ID_COMMIT) {
+            uint16_t c = uprise_parts_crc(parts);
+            buf[5] = (uint8_t)(c & 0xFFu);
+            buf[6] = (uint8_t)(c >> 8);
+            uprise_e2e_protect_commit(buf, (uint8_t)(buf[1] % 15u));
+        } else if (protect && id == UPRISE_ID_STATE_FD) {
+            uprise_e2e_protect_state_fd(buf, buf[2]);
+        }
         app_on_frame(id, buf, len);
     }
     return 0;

@@ -23,6 +23,10 @@ static struct {
     int in_step;           /* a COMMIT / STATE_FD is being handled */
     int step_ok;           /* ... and its step is valid and fresh */
     uint16_t step_seq;
+    uint8_t step_ctr;      /* the request's E2E counter: TORQUE echoes it (mod 15) */
+    /* E2E (docs/protocol.md): counters of the last accepted COMMIT / STATE_FD */
+    int ctr_valid_commit, ctr_valid_fd;
+    unsigned last_ctr_commit, last_ctr_fd;
     int last_ok;           /* the last step handled was valid */
     uint32_t ticks_since_ok;
     /* freshness (docs/firmware.md "Freshness"): the seq window and the age of pending parts */
@@ -39,6 +43,38 @@ static void drop_parts(void)
 {
     m.parts = 0;
     m.parts_age = 0;
+}
+
+/* The E2E counter of an authentic COMMIT / STATE_FD is fresh when RESET (or the first since
+ * boot) or 1..max_delta ahead of the last accepted one; a fresh one is accepted. */
+static int ctr_ok(unsigned ctr, int *valid, unsigned *last, unsigned mod, unsigned max_delta, uint8_t cmd)
+{
+    if (ctr >= mod) {
+        return 0;
+    }
+    if (cmd != UPRISE_CMD_RESET && *valid) {
+        unsigned d = (ctr + mod - *last) % mod;
+        if (d == 0u || d > max_delta) {
+            return 0;
+        }
+    }
+    *valid = 1;
+    *last = ctr;
+    return 1;
+}
+
+/* COMMIT.parts_crc over the parts the model holds. */
+static int parts_crc_ok(const uint8_t *commit)
+{
+    uint8_t b[32];
+    for (int i = 0; i < 8; i++) {
+        uint32_t u = (uint32_t)m.in[i];
+        b[4 * i] = (uint8_t)u;
+        b[4 * i + 1] = (uint8_t)(u >> 8);
+        b[4 * i + 2] = (uint8_t)(u >> 16);
+        b[4 * i + 3] = (uint8_t)(u >> 24);
+    }
+    return uprise_parts_crc(b) == (uint16_t)(commit[5] | (commit[6] << 8));
 }
 
 /* A COMMIT / STATE_FD is fresh when RESET or 1..SEQ_WINDOW ahead of the last fresh one. */
@@ -143,17 +179,21 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
         real_app_on_frame(id, data, len);
         return;
     }
-    if (id == UPRISE_ID_COMMIT && len == 8u && data[2] <= 1u) {
-        uint16_t seq = (uint16_t)(data[0] | (data[1] << 8));
-        if (!fresh(seq, data[2])) {  /* a replay: no step at all, its parts are gone */
+    uint8_t ctr = 0u;
+    if (id == UPRISE_ID_COMMIT && len == 8u && uprise_e2e_check_commit(data, &ctr) == UPRISE_E2E_OK
+            && data[4] <= 1u && ctr_ok(ctr, &m.ctr_valid_commit, &m.last_ctr_commit, 15u,
+                                       UPRISE_E2E_MAX_DELTA_P11, data[4])) {
+        uint16_t seq = (uint16_t)(data[2] | (data[3] << 8));
+        if (!fresh(seq, data[4])) {  /* a replay: no step at all, its parts are gone */
             drop_parts();
             real_app_on_frame(id, data, len);
             return;
         }
         accept_seq(seq);
-        if (m.parts == 0xFu) {
-            begin_step(m.in, data[2], seq);
-        } else {              /* INCOMPLETE: no torque, nothing latched or cleared */
+        m.step_ctr = ctr;
+        if (m.parts == 0xFu && parts_crc_ok(data)) {
+            begin_step(m.in, data[4], seq);
+        } else {              /* INCOMPLETE or parts != parts_crc: no torque, nothing latched or cleared */
             m.in_step = 1;
             m.step_ok = 0;
             m.step_seq = seq;
@@ -163,24 +203,26 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
         end_step();
         return;
     }
-    if (id == UPRISE_ID_STATE_FD && len == 48u) {
+    if (id == UPRISE_ID_STATE_FD && len == 48u && uprise_e2e_check_state_fd(data, &ctr) == UPRISE_E2E_OK) {
         int zero = 1;
-        for (unsigned i = 35u; i < 48u; i++) {
+        for (unsigned i = 38u; i < 48u; i++) {
             zero &= data[i] == 0u;
         }
-        if (zero && data[34] <= 1u) {
+        if (zero && data[37] <= 1u && ctr_ok(ctr, &m.ctr_valid_fd, &m.last_ctr_fd, 256u,
+                                             UPRISE_E2E_MAX_DELTA_P05, data[37])) {
             int32_t in[8];
             for (int i = 0; i < 8; i++) {
-                in[i] = get_i32(data + 4 * i);
+                in[i] = get_i32(data + 3 + 4 * i);
             }
-            uint16_t seq = (uint16_t)(data[32] | (data[33] << 8));
+            uint16_t seq = (uint16_t)(data[35] | (data[36] << 8));
             drop_parts();
-            if (!fresh(seq, data[34])) {
+            if (!fresh(seq, data[37])) {
                 real_app_on_frame(id, data, len);
                 return;
             }
             accept_seq(seq);
-            begin_step(in, data[34], seq);
+            m.step_ctr = (uint8_t)(ctr % 15u);
+            begin_step(in, data[37], seq);
             real_app_on_frame(id, data, len);
             end_step();
             return;
@@ -195,9 +237,14 @@ void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
     if (len != 8u) {
         shadow_fail("reply of a length other than 8");
     }
+    uint8_t ctr = 0u;
+    if ((id == UPRISE_ID_TORQUE && uprise_e2e_check_torque(data, &ctr) != UPRISE_E2E_OK)
+            || (id == UPRISE_ID_STATUS && uprise_e2e_check_status(data, &ctr) != UPRISE_E2E_OK)
+            || (id == UPRISE_ID_STATUS_E2E && uprise_e2e_check_status_e2e(data, &ctr) != UPRISE_E2E_OK)) {
+        shadow_fail("a reply without a valid E2E header");
+    }
     if (id == UPRISE_ID_TORQUE) {
         shadow_torques++;
-        uint16_t seq = (uint16_t)(data[0] | (data[1] << 8));
         uint8_t fault = data[3];
         int32_t tau = get_i32(data + 4);
         if (mag(tau) > (int64_t)UPRISE_TAU_LIMIT) {
@@ -209,13 +256,13 @@ void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
         if (!m.in_step) {
             shadow_fail("S1: TORQUE outside the handling of a COMMIT");
         }
-        if (seq != m.step_seq) {
-            shadow_fail("S1: TORQUE seq is not the COMMIT's");
+        if (ctr != m.step_ctr) {
+            shadow_fail("S1: TORQUE does not echo the request's E2E counter");
         }
         if (tau != 0 && !m.step_ok) {
             shadow_fail("S1: non-zero torque without a valid, fresh step");
         }
-    } else if (id == UPRISE_ID_STATUS) {
+    } else if (id == UPRISE_ID_STATUS || id == UPRISE_ID_STATUS_E2E) {
         shadow_statuses++;
     } else {
         shadow_fail("reply with an unknown id");
