@@ -1,8 +1,8 @@
 """The HIL runner: the simulated plant in closed loop with a device under test over a Link.
 
 Each control period: observe the plant, quantise with the law's Q formats, send the four
-request frames and COMMIT(seq) (on a CAN FD link: the one STATE_FD frame), wait for
-TORQUE(seq), apply the torque. Every reply is
+request frames and COMMIT(seq) (on a CAN FD link: the one STATE_FD frame), wait for the
+TORQUE echoing the request's E2E counter, apply the torque. Every reply is
 checked (a) against the float reference fed the same dequantised inputs (tolerance = the
 fixed-point error bound) and (b) bit for bit against the cffi build of the same C law. Wrong,
 stale, late and missing replies, bad frames and device faults are all counted and reported;
