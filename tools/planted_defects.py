@@ -122,7 +122,7 @@ DEFECTS = [
            ("tests/test_firmware_build.py::test_e2e_rejects_each_class_and_counts_it",),
            "the firmware acts on a repeated E2E counter (a replayed frame)"),
     Defect("e2e-parts-crc-ignored", "firmware/app/app.c",
-           "(g.parts == PARTS_ALL) ? parts_crc_ok(parts_crc) : 1", "1",
+           "return uprise_parts_crc(b) == parts_crc;", "return (int)((uprise_parts_crc(b) ^ parts_crc) | 1u);",
            ("tests/test_firmware_build.py::test_e2e_rejects_each_class_and_counts_it",),
            "parts that do not match COMMIT.parts_crc make a step"),
     Defect("e2e-p11-crc-init", "codegen/templates/uprise_proto.h.j2",
