@@ -89,6 +89,21 @@ class Codegen:
 
 
 @dataclass(frozen=True)
+class Law:
+    """Optional [law] section: structure beyond the paper (docs/robust-law.md). Every default
+    is "off": a configuration without the section is the paper's law, bit for bit."""
+    boundary: float = 1.0            # Phi in tanh(S / Phi); 1 = eq. (33) as printed
+    observer_gain: float = 0.0       # L of the torque-channel disturbance observer, N m s/m; 0 = off
+    observer_limit: float = 3.0      # N m, |d_hat| is clamped here (the range the C law is sized for)
+    theta_d_bandwidth: float = 0.0   # rad/s, critically damped filter of theta_s(phi) -> theta_d, dots; 0 = off
+    preview: float = 0.0             # s, theta_d from the slope at x + preview * xdot_d; 0 = off
+
+    @property
+    def enabled(self) -> bool:
+        return self != Law()
+
+
+@dataclass(frozen=True)
 class Config:
     plant: Plant
     controller: Gains
@@ -97,6 +112,7 @@ class Config:
     envelope: Envelope
     source: str = "<built-in>"
     codegen: Codegen = Codegen()
+    law: Law = Law()
 
     def replace(self, **sections: Any) -> "Config":
         """A copy with whole sections or single fields replaced: replace(controller={"beta1": 0})."""
@@ -115,6 +131,8 @@ class Config:
         d.pop("source")
         if self.codegen == Codegen():
             d.pop("codegen")      # the default: digests of configurations without it unchanged
+        if not self.law.enabled:
+            d.pop("law")          # likewise: the paper configuration's digest stays what it was
         return d
 
     def digest(self) -> str:
@@ -179,14 +197,15 @@ def check_tau_error(v: Any, what: str = "--tau-error") -> float:
 def from_mapping(raw: Mapping[str, Any], source: str = "<mapping>") -> Config:
     """Build and validate a Config from a parsed TOML document."""
     for key in raw:
-        if key not in _SECTIONS and key != "codegen":
-            raise ConfigError(f"{key}: unknown section (known: {', '.join(_SECTIONS)}, codegen)")
+        if key not in _SECTIONS and key not in ("codegen", "law"):
+            raise ConfigError(f"{key}: unknown section (known: {', '.join(_SECTIONS)}, codegen, law)")
     parts = {}
     for name, cls in _SECTIONS.items():
         if name not in raw:
             raise ConfigError(f"{name}: missing section")
         parts[name] = _build(name, cls, raw[name])
-    cfg = Config(**parts, source=source, codegen=_codegen(raw.get("codegen", {})))
+    law = _build("law", Law, raw.get("law", {}))
+    cfg = Config(**parts, source=source, codegen=_codegen(raw.get("codegen", {})), law=law)
     validate(cfg)
     return cfg
 
@@ -260,6 +279,35 @@ def validate(cfg: Config) -> None:
     from host.model import check_envelope
 
     check_envelope(cfg)
+    _law(cfg)
+
+
+#: largest T * omega of the discrete observer and theta_d filter (stable below 2, monotone below 1)
+MAX_STEP_GAIN = 0.5
+MAX_PREVIEW = 2.0          # s: a longer look-ahead plans for slope the robot is nowhere near
+
+
+def _law(cfg: Config) -> None:
+    """The [law] options: ranges, and the discrete stability of the observer and filter."""
+    w, T = cfg.law, cfg.rate.control_dt
+    _positive("law", w, "boundary", "observer_limit")
+    _positive("law", w, "observer_gain", "theta_d_bandwidth", "preview", allow_zero=True)
+    if w.observer_gain > 0 and w.observer_limit > cfg.limits.torque:
+        raise ConfigError(f"law.observer_limit: must not exceed limits.torque = {cfg.limits.torque!r} N m, "
+                          f"got {w.observer_limit!r}")
+    if w.observer_gain > 0:
+        from host.model import observer_rate_range
+
+        lo, hi = observer_rate_range(cfg)
+        if T * hi > MAX_STEP_GAIN:
+            raise ConfigError(f"law.observer_gain: T L g1 reaches {T * hi:.3g} over the envelope (observer pole "
+                              f"1 - T L g1); at most {MAX_STEP_GAIN:g}: lower it below "
+                              f"{MAX_STEP_GAIN / (T * hi) * w.observer_gain:.4g}, got {w.observer_gain!r}")
+    if T * w.theta_d_bandwidth > MAX_STEP_GAIN:
+        raise ConfigError(f"law.theta_d_bandwidth: T omega = {T * w.theta_d_bandwidth:.3g} (filter pole 1 - T omega); "
+                          f"at most {MAX_STEP_GAIN:g}, got {w.theta_d_bandwidth!r}")
+    if w.preview > MAX_PREVIEW:
+        raise ConfigError(f"law.preview: at most {MAX_PREVIEW:g} s, got {w.preview!r}")
 
 
 # -- semantic ranges ------------------------------------------------------------------------

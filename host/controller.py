@@ -23,9 +23,13 @@ VARIANTS = ("tss", "ss")
 
 
 def make_law(cfg: Config, variant: str = "tss", lib=SCALAR):
-    """law(x, xd, th, thd, x_d, xd_d, xdd_d, phi) -> tau, written once for scalars and arrays."""
+    """law(x, xd, th, thd, x_d, xd_d, xdd_d, phi) -> tau, written once for scalars and arrays.
+
+    With a [law] section (cfg.law.enabled) the law has state: a :class:`StatefulLaw`."""
     if variant not in VARIANTS:
         raise UserError(f"controller: must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    if cfg.law.enabled:
+        return StatefulLaw(cfg, variant, lib)
     g = cfg.controller
     k = Coeffs.of(cfg.plant)
     fg = make_nominal_fg(k, lib)
@@ -59,9 +63,85 @@ def make_law(cfg: Config, variant: str = "tss", lib=SCALAR):
     return law
 
 
+class StatefulLaw:
+    """The law with the [law] options (docs/robust-law.md), one control step per call.
+
+    State (per variant, arrays with the batch engine): the disturbance observer's z and the
+    theta_d filter's (theta_f, thetadot_f). ``reset()`` empties it; the next call starts it
+    from that step's inputs (d_hat = 0, theta_f = theta_s, thetadot_f = 0), as the C law does
+    after the firmware's safe state.
+
+    Observer (x channel, where g1 > 0 over the whole envelope): with w = xdot,
+        d_hat = z + L w,   z' = -L (f1 + g1 (tau + d_hat))   =>   d_hat' = L g1 (d - d_hat)
+    for a disturbance d that enters with the motor torque (friction, the pulse). Forward Euler
+    at the control period T; d_hat clamped to +-observer_limit, z to the range that keeps it
+    so. theta_d filter: theta_f'' = w^2 (theta_r - theta_f) - 2 w theta_f', Euler, poles 1 - T w.
+    """
+
+    def __init__(self, cfg: Config, variant: str = "tss", lib=SCALAR) -> None:
+        g, w = cfg.controller, cfg.law
+        k = Coeffs.of(cfg.plant)
+        self.fg = make_nominal_fg(k, lib)
+        self.ths = make_theta_s(k, lib)
+        self.lib, self.T, self.limit = lib, cfg.rate.control_dt, cfg.limits.torque
+        self.a1, self.a2, self.k1, self.k2, self.eta, self.eps = g.alpha1, g.alpha2, g.k1, g.k2, g.eta, g.epsilon
+        self.b1, self.b2 = (g.beta1, g.beta2) if variant == "tss" else (0.0, 0.0)
+        self.rho1, self.rho2 = g.q1 / g.p1, g.q2 / g.p2
+        self.floor1 = g.e_floor if self.rho1 < 1.0 else 0.0
+        self.floor2 = g.e_floor if self.rho2 < 1.0 else 0.0
+        self.switch = lib.tanh if g.switching == "tanh" else lib.sign
+        self.phi_b, self.L, self.dlim = w.boundary, w.observer_gain, w.observer_limit
+        self.zlim = w.observer_limit + w.observer_gain * cfg.envelope.xdot
+        self.wf, self.preview = w.theta_d_bandwidth, w.preview
+        self.reset()
+
+    def reset(self) -> None:
+        self.z = self.thf = self.thfd = None
+
+    def _clip(self, v, lim):
+        return min(max(v, -lim), lim) if self.lib is SCALAR else np.clip(v, -lim, lim)
+
+    def __call__(self, x, xd, th, thd, x_d, xd_d, xdd_d, phi, phi_ahead=None):
+        lib = self.lib
+        f1, g1, f2, g2 = self.fg(th, thd, phi)
+        th_r = self.ths(phi if phi_ahead is None or self.preview == 0 else phi_ahead)
+        if self.wf > 0:
+            if self.thf is None:
+                self.thf, self.thfd = th_r, 0.0 * th_r
+            th_d, thd_d = self.thf, self.thfd
+            thdd_d = self.wf * self.wf * (th_r - th_d) - 2.0 * self.wf * thd_d
+        else:
+            th_d, thd_d, thdd_d = th_r, 0.0, 0.0
+        a1, a2, b1, b2, rho1, rho2 = self.a1, self.a2, self.b1, self.b2, self.rho1, self.rho2
+        e1, e2 = x - x_d, xd - xd_d
+        e3, e4 = th - th_d, thd - thd_d
+        m1, m3 = abs(e1), abs(e3)
+        s1 = e2 + a1 * e1 + b1 * lib.copysign(m1 ** rho1, e1)
+        s2 = e4 + a2 * e3 + b2 * lib.copysign(m3 ** rho2, e3)
+        t1 = -(f1 + a1 * e2 + rho1 * b1 * lib.maximum(m1, self.floor1) ** (rho1 - 1.0) * e2 - xdd_d) / g1
+        t2 = -(f2 + a2 * e4 + rho2 * b2 * lib.maximum(m3, self.floor2) ** (rho2 - 1.0) * e4 - thdd_d) / g2
+        S = self.k1 * s1 + self.k2 * s2
+        kg = self.k1 * g1 + self.k2 * g2
+        tsw = -(self.k1 * g1 * t2 + self.k2 * g2 * t1 + self.eta * self.switch(S / self.phi_b) + self.eps * S) / kg
+        u = t1 + t2 + tsw
+        if self.L > 0:
+            if self.z is None:
+                self.z = -self.L * xd
+            d_hat = self._clip(self.z + self.L * xd, self.dlim)
+            tau = self._clip(u - d_hat, self.limit)
+            self.z = self._clip(self.z - self.T * self.L * (f1 + g1 * (tau + d_hat)), self.zlim)
+        else:
+            tau = self._clip(u, self.limit)
+        if self.wf > 0:
+            self.thf = th_d + self.T * thd_d
+            self.thfd = thd_d + self.T * thdd_d
+        return tau
+
+
 @dataclass
 class Controller:
-    """A configured controller: ``torque`` takes floats or numpy arrays (broadcast)."""
+    """A configured controller: ``torque`` takes floats or numpy arrays (broadcast).
+    With a [law] section the law has state: feed steps in order (``scalar``), ``reset()``."""
 
     cfg: Config
     variant: str
@@ -69,6 +149,15 @@ class Controller:
     def __post_init__(self) -> None:
         self.scalar = make_law(self.cfg, self.variant, SCALAR)
         self._array = make_law(self.cfg, self.variant, ARRAY)
+
+    @property
+    def stateful(self) -> bool:
+        return isinstance(self.scalar, StatefulLaw)
+
+    def reset(self) -> None:
+        if self.stateful:
+            self.scalar.reset()
+            self._array.reset()
 
     def torque(self, x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi):
         args = (x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi)

@@ -24,6 +24,14 @@ def settling_time(t: np.ndarray, err: np.ndarray, band: float, t_from: float = 0
     return float(tt[last + 1] - t_from)
 
 
+def torque_variation(tr: dict) -> float:
+    """Total variation of the commanded torque per second of run, sum |tau[k+1] - tau[k]| / T_run
+    (N m/s): how hard the law works the motor, e.g. against measurement noise."""
+    tau, t = tr["tau"], tr["t"]
+    span = float(t[-1] - t[0]) if t.size > 1 else 0.0
+    return float(np.sum(np.abs(np.diff(tau))) / span) if span > 0 else 0.0
+
+
 def stabilize(tr: dict, scenario) -> dict:
     t, x, x_d = tr["t"], tr["x"], tr["x_d"]
     e_th = tr["theta"] - tr["theta_d"]
@@ -37,6 +45,7 @@ def stabilize(tr: dict, scenario) -> dict:
         "settling_time_theta": settling_time(t, e_th, THETA_BAND, 0.0, t_pulse),
         "overshoot_x_pct": float(100.0 * max(0.0, np.max((x[before] - x_d[before]) / step))),
         "peak_abs_tau": float(np.max(np.abs(tr["tau"]))),
+        "tau_tv_per_s": torque_variation(tr),
         "steady_x_error": float(abs(x[before][-1] - x_d[before][-1])) if before.any() else None,
         "steady_theta": float(tr["theta"][before][-1]) if before.any() else None,
         "steady_tau": float(tr["tau"][before][-1]) if before.any() else None,
@@ -77,6 +86,7 @@ def terrain(tr: dict, scenario) -> dict:
         "final_x_err": float(x[-1] - x_d[-1]),
         "peak_abs_tau": float(np.max(np.abs(tr["tau"]))),
         "rms_tau": float(np.sqrt(np.mean(tr["tau"] ** 2))),
+        "tau_tv_per_s": torque_variation(tr),
         "segments": segs,
     }
 

@@ -192,3 +192,14 @@ def check_envelope(cfg) -> None:
             f"controller.k1/k2: k1 g1 + k2 g2 comes within {small:.4g} of zero over the envelope (largest "
             f"{big:.4g}; need at least {DENOMINATOR_MARGIN:.0%} of it)"
         )
+
+
+def observer_rate_range(cfg) -> tuple[float, float]:
+    """(min, max) of L g1 over the envelope: the disturbance observer's error decays at this rate
+    (continuous time). g1 = (c/r + b)/det depends on theta + phi only, through b = m_p l cos."""
+    k = Coeffs.of(cfg.plant)
+    psi = np.linspace(0.0, min(cfg.envelope.theta + cfg.envelope.phi, math.pi / 2), 2001)
+    b = k.mpl * np.cos(psi)
+    g1 = (k.c / k.r + b) / (k.a * k.c - b * b)
+    L = cfg.law.observer_gain
+    return float(L * g1.min()), float(L * g1.max())
