@@ -12,6 +12,7 @@ import sys
 SUBCOMMANDS = [
     "hil.cmd_sim",    # hil sim: the float reference alone
     "hil.cmd_run",    # hil run: closed loop against a device under test
+    "hil.cmd_campaign",  # hil campaign: a scenario over plant variations
     "hil.vcan",       # hil vcan-run: a command with a working SocketCAN vcan0
 ]
 

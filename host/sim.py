@@ -78,11 +78,13 @@ class Observation(NamedTuple):
 
 
 class ClosedLoop:
-    def __init__(self, scenario, torque_limit: float | None = None) -> None:
+    def __init__(self, scenario, torque_limit: float | None = None, plant=None, friction: str | None = None) -> None:
+        """``plant``/``friction``: the simulated robot differs from the configuration's (the
+        controller keeps the nominal model): robustness campaigns (host/campaign.py)."""
         self.scenario = scenario
         cfg = scenario.config
-        self.k = Coeffs.of(cfg.plant)
-        self.accel = make_accel(self.k, scenario.friction)
+        self.k = Coeffs.of(plant if plant is not None else cfg.plant)
+        self.accel = make_accel(self.k, friction or scenario.friction)
         self.theta_s = make_theta_s(self.k)
         self.preview = cfg.law.preview
         self.dt_c = cfg.rate.control_dt
