@@ -131,6 +131,7 @@ def _context(cfg, d: Design) -> dict:
         env_checks=[{"name": n, "raw": d.env_raw[n]} for n in numeric.WIRE],
         stmts=d.stmts, n_name=d.n_name, r_name=d.r_name, q_n=d.q_n, q_r=d.q_r, tau_shift=d.tau_shift,
         tau_negate=d.tau_negate, d_name=d.float_d, tau_scale=c_float(2.0 ** d.q_tau), rounding=d.rounding,
+        observer=d.observer,
     )
 
 
@@ -159,7 +160,7 @@ def render(cfg, arith: str = "fixed", rounding: str = "nearest", plan=None,
         from codegen.proof import FINAL_BOXES, prove
 
         pr = prove(d, FINAL_BOXES)
-        d.proof_bound = pr.bound
+        d.proof_bound = pr.bound + (d.observer["d_err"] if d.observer else 0.0)   # tau = clip(u - d_hat)
         d.proof_box = {k: list(pr.worst_box[k]) for k in ("th", "ph")}
     ctx = _context(cfg, d)
     env = _env()
@@ -205,6 +206,8 @@ def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> di
         "proof_worst_box": (d.proof_box if d.arith == "fixed" else None),   # (theta, phi) of the largest bound
         "plan": (d.plan.as_dict() if d.arith == "fixed" and d.plan else None),
         "saturating_ops": list(d.saturating),
+        **({"stateful": True, "observer": {k: v for k, v in d.observer.items() if not k.startswith("tail")}}
+           if d.observer else {}),
         "probes": [{"index": i, "name": name, "kind": kind, "q_in": qi, "q_out": qo}
                    for i, (name, _fn, kind, qi, qo) in enumerate(d.probes)],
         "approximations": {

@@ -459,6 +459,7 @@ class Design:
     limit: float = 0.0
     proof_bound: float = float("nan")               # codegen.proof: the bound by subdivision (N m)
     proof_box: dict = field(default_factory=dict)   # its worst box in (theta, phi)
+    observer: dict | None = None                    # law.observer_gain > 0: observer_design()
 
     @property
     def qformats(self) -> dict[str, int]:
@@ -530,6 +531,7 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     g = cfg.controller
     env = cfg.envelope
     k = Coeffs.of(cfg.plant)
+    check_generable(cfg, arith)
     wq = wire_formats(cfg)
     qin = {n: wq[n] for n in WIRE}
     q_tau = wq["tau"]
@@ -659,17 +661,21 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     A1 = b.sub(A1, xdd, "A1x", doc="A1 - xddot_d")
     s2, A2 = channel(2, e3, e4, g.alpha2, g.beta2, g.p2, g.q2, "e3")
     S = b.add(b.mul(s1, b.const(g.k1), "k1s1"), b.mul(s2, b.const(g.k2), "k2s2"), "S", doc="S = k1 s1 + k2 s2")
+    # law.boundary = Phi: the switching function sees S / Phi (1: eq. (33) as printed, no node)
+    Sw = S if cfg.law.boundary == 1.0 else b.requant(b.mul(S, b.const(1.0 / cfg.law.boundary), "Sp"), "SP",
+                                                      doc="S / Phi (law.boundary)")
     if g.switching == "tanh":
         if fx:
-            tanh_spec = approx.design_tanh(S.q, S.mag, target=plan.tanh)
-            th_s = b.call("uprise_tanh", S, "tS", -1.0, 1.0, tanh_spec.approx_err + S.err, tanh_spec.q_out, "tanh(S)",
+            tanh_spec = approx.design_tanh(Sw.q, Sw.mag, target=plan.tanh)
+            th_s = b.call("uprise_tanh", Sw, "tS", -1.0, 1.0, tanh_spec.approx_err + Sw.err, tanh_spec.q_out,
+                          "tanh(S)" if Sw is S else "tanh(S / Phi)",
                           info={"kind": "tanh", "approx": tanh_spec.approx_err})
-            probes.append(("uprise_tanh", "uprise_tanh", "tanh", S.q, tanh_spec.q_out))
+            probes.append(("uprise_tanh", "uprise_tanh", "tanh", Sw.q, tanh_spec.q_out))
         else:
-            tanh_spec = _float_tanh_spec(S.mag)
-            th_s = b.call("uprise_tanh", S, "tS", -1.0, 1.0, 0.0, 0, "tanh(S)", info={"kind": "tanh", "approx": 0.0})
+            tanh_spec = _float_tanh_spec(Sw.mag)
+            th_s = b.call("uprise_tanh", Sw, "tS", -1.0, 1.0, 0.0, 0, "tanh(S)", info={"kind": "tanh", "approx": 0.0})
     else:
-        # sign(S): exact, as the reference's np.sign (0 at 0)
+        # sign(S): exact, as the reference's np.sign (0 at 0); sign(S / Phi) = sign(S)
         b.use(S)
         n = Node("tS", -1.0, 1.0, 0.0, 30, op="sign", args=(S,))
         if fx:
@@ -703,6 +709,8 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     if D.lo - D.err <= 0 <= D.hi + D.err:
         raise ValueError("D = k1 G1 + k2 G2 is not proven away from zero over the envelope")
     negD = D.hi < 0
+    obs = observer_design(b, cfg, k, qin, q_tau, R1, R2, bb, psi, psi_max, plan, polys) \
+        if fx and cfg.law.observer_gain > 0 else None
     recip_spec = None
     notes: list[str] = []
     limit = cfg.limits.torque
@@ -725,6 +733,8 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
         rel = R.err / R.lo
         r_part = min(nmax * R.err + N.err * R.err, limit * rel)
         err_bound = r_part + R.hi * N.err + tau_round_err(limit, tau_limit_raw, q_tau)
+        if obs is not None:
+            err_bound += obs["d_err"]        # tau = clip(u - d_hat): clip is 1-Lipschitz
         n_name, r_name, q_n, q_r = N.name, R.name, N.q, R.q
     else:
         tau_shift, err_bound = 0, float("nan")
@@ -736,7 +746,120 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
                   recip=recip_spec, n_name=n_name, r_name=r_name, q_n=q_n, q_r=q_r, tau_shift=tau_shift,
                   saturating=b.saturating, err_bound=err_bound, notes=notes, probes=probes,
                   float_n=N.name, float_d=D.name, tau_negate=not negD, rounding=rounding,
-                  plan=plan, inputs=inputs, out_nodes=(N, R if fx else D), limit=limit)
+                  plan=plan, inputs=inputs, out_nodes=(N, R if fx else D), limit=limit, observer=obs)
+
+
+def check_generable(cfg, arith: str) -> None:
+    """The [law] options the generated law carries: boundary layer (both ariths), observer
+    (fixed). The theta_d filter and the preview are in the float reference only (the preview
+    needs the slope ahead, which no wire signal carries yet): refused, never silently dropped."""
+    w = cfg.law
+    if w.theta_d_bandwidth > 0:
+        raise ValueError("law.theta_d_bandwidth: the theta_d filter is in the float reference only, not in the "
+                         "generated law; set it to 0 to generate C")
+    if w.preview > 0:
+        raise ValueError("law.preview: the slope preview needs phi ahead of the robot, which no wire signal "
+                         "carries; set it to 0 to generate C")
+    if w.observer_gain > 0 and arith != "fixed":
+        raise ValueError("law.observer_gain: the disturbance observer is generated in fixed point only (--arith fixed)")
+
+
+def observer_design(b: "Builder", cfg, k, qin: dict, q_tau: int, R1: Node, R2: Node, bb: Node, psi: Node,
+                    psi_max: float, plan, polys: list) -> dict:
+    """The torque-channel disturbance observer of host.controller.StatefulLaw in fixed point.
+
+    State z (static in the C law), |z| <= zlim = D + L xdot_max (clamped). Per step:
+        d_hat = clamp(z + L xdot, +-D)                        (Q_tau)
+        tau   = clip(-N/D_sw - d_hat, +-limit)
+        z    <- clamp(z - T L (P + G (tau + d_hat)) / det, +-zlim)
+    with P = c R1 - b R2, G = c/r + b (so that f1 + g1 u = (P + G u)/det) and 1/det a
+    polynomial in psi (det = a c - m_p^2 l^2 cos^2 psi is in [a c - (m_p l)^2, a c]: no
+    division). Every format below is the largest that holds its proven range; the C lines
+    are emitted by the template after the torque (``tail``)."""
+    w = cfg.law
+    L, D, T = w.observer_gain, w.observer_limit, cfg.rate.control_dt
+    zlim = D + L * cfg.envelope.xdot * 2.0 ** 0          # |xdot| <= envelope.xdot (checked on entry)
+    u_max = cfg.limits.torque + D
+    cR1 = b.mul(R1, b.const(k.c), "obcR1")
+    bR2 = b.mul(bb, R2, "obbR2")
+    P = b.requant(b.sub(cR1, bR2, "obP0"), "obP", doc="c R1 - b R2 (observer)")
+    G = b.requant(b.add(b.const(k.c / k.r), bb, "obG0"), "obG", doc="c/r + b (observer)")
+    ac, m2 = k.a * k.c, k.mpl ** 2
+    spec = approx.design_poly("inv_det", "1/det = 1/(a c - (m_p l cos psi)^2)",
+                              lambda p: 1.0 / (ac - m2 * np.cos(p) ** 2), -psi_max, psi_max, "even", plan.poly)
+    polys.append(spec)
+    idet = b.requant(b.poly(spec, psi, "idet0", "1/det"), "idet", doc="1/det (observer)")
+    qz = fit_q(zlim)
+    qx = qin["xdot"]
+    qL = min(fit_q(L), 30)
+    L_raw = int(round(L * 2.0 ** qL))
+    s_lx = qx + qL - qz
+    acc_max = max(abs(P.lo), abs(P.hi)) + P.err + (max(abs(G.lo), abs(G.hi)) + G.err) * u_max
+    q_acc = fit_q(acc_max)
+    xm_max = acc_max * (max(abs(idet.lo), abs(idet.hi)) + idet.err)
+    q_xm = fit_q(xm_max)
+    TL = T * L
+    q_tl = fit_q(TL, cap=62)
+    q_tl = min(q_tl, 62 - 31)                              # TL_raw * xm stays within int64 with margin
+    while TL * 2.0 ** q_tl >= 2.0 ** 31:
+        q_tl -= 1
+    tl_raw = int(round(TL * 2.0 ** q_tl))
+    s_acc_g = G.q + q_tau - q_acc
+    s_xm = q_acc + idet.q - q_xm
+    s_dz = q_xm + q_tl - qz
+    for name, sh in (("L xdot", s_lx), ("G u", s_acc_g), ("acc / det", s_xm), ("T L xm", s_dz)):
+        if not 1 <= sh <= 62:
+            raise ValueError(f"observer: shift of {name} is {sh}, outside 1..62")
+
+    def rshift(expr: str, sh: int) -> str:
+        return f"(({expr}) + ((int64_t)1 << {sh - 1})) >> {sh}"      # to nearest, ties up
+
+    def align(name: str, q_from: int, q_to: int) -> str:
+        if q_from == q_to:
+            return f"(int64_t){name}"
+        if q_from < q_to:
+            return f"((int64_t){name} * ((int64_t)1 << {q_to - q_from}))"
+        return f"({rshift(f'(int64_t){name}', q_from - q_to)})"
+
+    zlim_raw = int(math.floor(zlim * 2.0 ** qz))
+    d_raw = int(math.floor(D * 2.0 ** q_tau))
+    lx = f"{rshift(f'(int64_t)in->xdot * (int64_t){c_int(L_raw)}', s_lx)}"
+    tail_pre = [
+        f"const int64_t ob_lx = {lx};   /* L xdot, Q{qz} */",
+        "if (uprise_obs_valid == 0u) {",
+        "    uprise_obs_z = (int32_t)(-ob_lx);   /* fresh start: d_hat = 0 */",
+        "    uprise_obs_valid = 1u;",
+        "}",
+        f"int64_t ob_d = {align('uprise_obs_z', qz, q_tau).replace('uprise_obs_z', '(uprise_obs_z + ob_lx)') if False else ''}".rstrip(),
+    ]
+    # d_hat in Q_tau from z + L xdot in Q_z (|z + L xdot| <= 2 zlim: int64)
+    dsum = "((int64_t)uprise_obs_z + ob_lx)"
+    if q_tau >= qz:
+        dexpr = f"({dsum} * ((int64_t)1 << {q_tau - qz}))" if q_tau > qz else dsum
+    else:
+        dexpr = f"({rshift(dsum, qz - q_tau)})"
+    tail_pre[-1] = f"int64_t ob_d = {dexpr};   /* d_hat, Q{q_tau} */"
+    tail_pre += [f"if (ob_d > {d_raw}) {{", f"    ob_d = {d_raw};", f"}} else if (ob_d < -{d_raw}) {{",
+                 f"    ob_d = -{d_raw};", "}"]
+    tail_post = [
+        "{",
+        f"    const int64_t ob_u = (int64_t)out->tau + ob_d;   /* tau + d_hat, Q{q_tau}, |.| <= {u_max:g} N m */",
+        f"    const int64_t ob_acc = {align(P.name, P.q, q_acc)} + ({rshift(f'(int64_t){G.name} * ob_u', s_acc_g)});"
+        f"   /* P + G u, Q{q_acc}, |.| <= {acc_max:.4g} */",
+        f"    const int64_t ob_xm = {rshift(f'ob_acc * (int64_t){idet.name}', s_xm)};   /* (P + G u) / det = model xddot, Q{q_xm} */",
+        f"    int64_t ob_z = (int64_t)uprise_obs_z - ({rshift(f'ob_xm * (int64_t){c_int(tl_raw)}', s_dz)});   /* T L = {TL:g}: Q{q_tl} */",
+        f"    if (ob_z > {zlim_raw}) {{", f"        ob_z = {zlim_raw};", f"    }} else if (ob_z < -{zlim_raw}) {{",
+        f"        ob_z = -{zlim_raw};", "    }",
+        "    uprise_obs_z = (int32_t)ob_z;",
+        "}",
+    ]
+    # d_hat's error against the exact z + L xdot at the same raw inputs: the rounding of L xdot
+    # to Q_z (half an LSB, L is exact in Q_L when it is a short binary number) and of the
+    # constant L, then the shift to Q_tau
+    d_err = 0.5 * 2.0 ** -qz + abs(L_raw / 2.0 ** qL - L) * cfg.envelope.xdot + (0.5 * 2.0 ** -q_tau if q_tau < qz else 0.0)
+    return {"L": L, "D": D, "zlim": zlim, "q_z": qz, "q_acc": q_acc, "q_xm": q_xm, "q_tl": q_tl,
+            "acc_max": acc_max, "xm_max": xm_max, "zlim_raw": zlim_raw, "d_raw": d_raw, "d_err": d_err,
+            "tail_pre": tail_pre, "tail_post": tail_post, "det_poly_err": spec.approx_err}
 
 
 # ---- float32 variants of the table helpers (same segmentation, float tables) -----------

@@ -47,6 +47,9 @@ typedef struct { int32_t x, xdot, theta, thetadot; int32_t x_d, xdot_d, xddot_d;
 typedef struct { int32_t tau; uint32_t flags; } uprise_law_out_t;
 void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out);
 void uprise_claw_batch(const int32_t *raw, size_t n, int32_t *tau, uint32_t *flags);
+void uprise_claw_batch_reset(const int32_t *raw, const uint8_t *reset, size_t n, int32_t *tau, uint32_t *flags);
+int uprise_claw_stateful(void);
+void uprise_claw_reset(void);
 int uprise_claw_has_probe(void);
 int32_t uprise_claw_probe(unsigned fn, int32_t x);
 void uprise_claw_probe_batch(unsigned fn, const int32_t *x, size_t n, int32_t *y);
@@ -68,6 +71,35 @@ void uprise_claw_batch(const int32_t *raw, size_t n, int32_t *tau, uint32_t *fla
         uprise_law_step(&in, &out);
         tau[i] = out.tau;
         flags[i] = out.flags;
+    }
+}
+
+/* Stateful laws (UPRISE_LAW_STATEFUL, law.observer_gain): reset[i] != 0 resets the law's
+ * state before step i, as the firmware's safe state does; a stateless law ignores it. */
+int uprise_claw_stateful(void)
+{
+#ifdef UPRISE_LAW_STATEFUL
+    return 1;
+#else
+    return 0;
+#endif
+}
+
+void uprise_claw_reset(void)
+{
+#ifdef UPRISE_LAW_STATEFUL
+    uprise_law_reset();
+#endif
+}
+
+void uprise_claw_batch_reset(const int32_t *raw, const uint8_t *reset, size_t n, int32_t *tau, uint32_t *flags)
+{
+    size_t i;
+    for (i = 0; i < n; i++) {
+        if (reset[i] != 0u) {
+            uprise_claw_reset();
+        }
+        uprise_claw_batch(raw + 8u * i, 1u, tau + i, flags + i);
     }
 }
 
@@ -194,6 +226,11 @@ class Law:
         self.envelope_raw = dict(self.manifest["envelope_raw"])
         self.error_bound = self.manifest.get("error_bound_tau")
         self.has_probe = bool(self.lib.uprise_claw_has_probe())
+        self.stateful = bool(self.lib.uprise_claw_stateful())
+
+    def reset(self) -> None:
+        """A stateful law's next step starts its state afresh (the firmware's safe state)."""
+        self.lib.uprise_claw_reset()
 
     # -- raw interface ----------------------------------------------------------------
     def step(self, raw: Mapping[str, int] | Sequence[int]) -> tuple[int, int]:
@@ -211,13 +248,24 @@ class Law:
         self.lib.uprise_law_step(inp, out)
         return int(out.tau), int(out.flags)
 
-    def step_batch(self, raw) -> tuple[np.ndarray, np.ndarray]:
+    def step_batch(self, raw, reset=None) -> tuple[np.ndarray, np.ndarray]:
+        """Rows in order. A stateful law starts afresh and also resets before every row where
+        ``reset`` (N bools) is true; a stateless law's rows are independent."""
         a = np.ascontiguousarray(raw, dtype=np.int32)
         if a.ndim != 2 or a.shape[1] != 8:
             raise UserError(f"step_batch: need an (N, 8) int32 array, got shape {a.shape}")
         n = a.shape[0]
         tau = np.empty(n, dtype=np.int32)
         flags = np.empty(n, dtype=np.uint32)
+        if self.stateful:
+            r = np.zeros(n, dtype=np.uint8) if reset is None else np.ascontiguousarray(reset, dtype=np.uint8)
+            if r.shape != (n,):
+                raise UserError(f"step_batch: reset must have one entry per row ({n}), got shape {r.shape}")
+            self.reset()
+            self.lib.uprise_claw_batch_reset(self.ffi.from_buffer("int32_t[]", a), self.ffi.from_buffer("uint8_t[]", r),
+                                             n, self.ffi.from_buffer("int32_t[]", tau),
+                                             self.ffi.from_buffer("uint32_t[]", flags))
+            return tau, flags
         self.lib.uprise_claw_batch(self.ffi.from_buffer("int32_t[]", a), n,
                                    self.ffi.from_buffer("int32_t[]", tau), self.ffi.from_buffer("uint32_t[]", flags))
         return tau, flags
