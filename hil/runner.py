@@ -413,8 +413,14 @@ class Runner:
         # (b) the same C through cffi, fed the same raw inputs: bit for bit. A reply with a
         # fault carries tau = 0 whatever the law says; its flags are the law's when the law
         # ran (a latched FALL/ENVELOPE/OVERFLOW), and 0 when it did not (INCOMPLETE ...).
+        resets = self._law_resets(tr, idx, fault) if len(idx) else None
+        z_c = None
         if self.law.claw is not None and self.opt.check_cffi and len(idx):
-            exp_tau, exp_flags = self.law.claw.step_batch(raw)
+            if resets is not None and self.law.claw.stateful:
+                exp_tau, exp_flags, zr, zv = self.law.claw.step_batch(raw, resets, state=True)
+                z_c = [float(v) * 2.0 ** -self.law.claw.q_z if ok_ else None for v, ok_ in zip(zr.tolist(), zv.tolist())]
+            else:
+                exp_tau, exp_flags = self.law.claw.step_batch(raw)
             exp_flags = (exp_flags & 0xFF).astype(np.uint8)
             ran = (fault == 0) | np.isin(fault, self._law_ran_codes)
             exp_flags = np.where(ran, exp_flags, 0)
@@ -446,7 +452,10 @@ class Runner:
         if ok.any():
             scale = np.array([2.0 ** -self.law.qformats[key] for key in LAW_INPUTS])
             phys = raw[ok].astype(float) * scale
-            tau_ref = np.asarray(self.ctl.torque(*phys.T), dtype=float)
+            if self.ctl.stateful:       # the same stateful law, from the C law's state at each step
+                tau_ref = self._stateful_reference(raw, resets, z_c)[ok]
+            else:
+                tau_ref = np.asarray(self.ctl.torque(*phys.T), dtype=float)
             tau_dev = tau_raw[ok].astype(float) * 2.0 ** -self.law.qformats["tau"]
             err = np.abs(tau_dev - tau_ref)
             st.n_err = len(err)
@@ -463,6 +472,49 @@ class Runner:
         if st.aborted:
             self._event(m, "abort", st.aborted)
         st.events.sort(key=lambda e: e["step"])
+
+    def _law_resets(self, tr: Trace, idx, fault):
+        """Where the device reset a stateful law (firmware/app/app.c): before the first step,
+        after every step answered with a fault, and after a TIMEOUT (its STATUS comes before
+        the next TORQUE). One flag per replied step; None for a stateless law."""
+        import numpy as np
+
+        if not self.ctl.stateful:
+            return None
+        r = np.zeros(len(idx), dtype=bool)
+        r[0] = True
+        r[1:] = fault[:-1] != 0
+        t_rx = tr.t_rx[idx]
+        for _step, kind, a, _b, t in tr.events:
+            if kind == EV_STATUS and (a & 0xFF) == self._timeout_code:
+                j = int(np.searchsorted(t_rx, t, side="right"))
+                if j < len(r):
+                    r[j] = True
+        return r
+
+    def _stateful_reference(self, raw, resets, z_c=None):
+        """The float reference's torques over the replied steps in order. With z_c (the C law's
+        observer state before each step, from the cffi replay) each step starts from that
+        state: the proven per-step bound then applies. (A replay of recorded inputs does not
+        close the observer's loop through the plant: two laws that each round a little
+        differently drift apart linearly there, 1.9e-8 N m per step measured; in closed loop
+        they stay within 1e-7 m, tests/test_robust_chain.py.) Without it (no cffi check) the
+        float law runs on its own state, reset as the device."""
+        import numpy as np
+
+        scale = [2.0 ** -self.law.qformats[key] for key in LAW_INPUTS]
+        law = self.ctl.scalar
+        law.reset()
+        out = np.empty(len(raw))
+        for j, row in enumerate(raw.tolist()):
+            phys = [v * s for v, s in zip(row, scale)]
+            if z_c is not None:
+                out[j] = law.torque_from(z_c[j], *phys)
+                continue
+            if resets[j]:
+                law.reset()
+            out[j] = law(*phys)
+        return out
 
     def _analyse_events(self, tr: Trace) -> None:
         """STATUS, bad frames, stale replies and overruns as the loop recorded them."""

@@ -47,7 +47,8 @@ typedef struct { int32_t x, xdot, theta, thetadot; int32_t x_d, xdot_d, xddot_d;
 typedef struct { int32_t tau; uint32_t flags; } uprise_law_out_t;
 void uprise_law_step(const uprise_law_in_t *in, uprise_law_out_t *out);
 void uprise_claw_batch(const int32_t *raw, size_t n, int32_t *tau, uint32_t *flags);
-void uprise_claw_batch_reset(const int32_t *raw, const uint8_t *reset, size_t n, int32_t *tau, uint32_t *flags);
+void uprise_claw_batch_reset(const int32_t *raw, const uint8_t *reset, size_t n, int32_t *tau, uint32_t *flags,
+                             int32_t *z, uint8_t *valid);
 int uprise_claw_stateful(void);
 void uprise_claw_reset(void);
 int uprise_claw_has_probe(void);
@@ -92,13 +93,21 @@ void uprise_claw_reset(void)
 #endif
 }
 
-void uprise_claw_batch_reset(const int32_t *raw, const uint8_t *reset, size_t n, int32_t *tau, uint32_t *flags)
+/* z[i], valid[i]: the state each step started from (the float reference is checked from it). */
+void uprise_claw_batch_reset(const int32_t *raw, const uint8_t *reset, size_t n, int32_t *tau, uint32_t *flags,
+                             int32_t *z, uint8_t *valid)
 {
     size_t i;
     for (i = 0; i < n; i++) {
         if (reset[i] != 0u) {
             uprise_claw_reset();
         }
+#ifdef UPRISE_LAW_STATEFUL
+        valid[i] = (uint8_t)uprise_law_state(&z[i]);
+#else
+        z[i] = 0;
+        valid[i] = 0u;
+#endif
         uprise_claw_batch(raw + 8u * i, 1u, tau + i, flags + i);
     }
 }
@@ -227,6 +236,7 @@ class Law:
         self.error_bound = self.manifest.get("error_bound_tau")
         self.has_probe = bool(self.lib.uprise_claw_has_probe())
         self.stateful = bool(self.lib.uprise_claw_stateful())
+        self.q_z = int(self.manifest["observer"]["q_z"]) if self.stateful else None
 
     def reset(self) -> None:
         """A stateful law's next step starts its state afresh (the firmware's safe state)."""
@@ -248,9 +258,10 @@ class Law:
         self.lib.uprise_law_step(inp, out)
         return int(out.tau), int(out.flags)
 
-    def step_batch(self, raw, reset=None) -> tuple[np.ndarray, np.ndarray]:
+    def step_batch(self, raw, reset=None, state: bool = False):
         """Rows in order. A stateful law starts afresh and also resets before every row where
-        ``reset`` (N bools) is true; a stateless law's rows are independent."""
+        ``reset`` (N bools) is true; a stateless law's rows are independent. ``state=True``
+        (stateful law): also the observer's raw z and valid flag each row started from."""
         a = np.ascontiguousarray(raw, dtype=np.int32)
         if a.ndim != 2 or a.shape[1] != 8:
             raise UserError(f"step_batch: need an (N, 8) int32 array, got shape {a.shape}")
@@ -262,10 +273,13 @@ class Law:
             if r.shape != (n,):
                 raise UserError(f"step_batch: reset must have one entry per row ({n}), got shape {r.shape}")
             self.reset()
+            z = np.empty(n, dtype=np.int32)
+            valid = np.empty(n, dtype=np.uint8)
             self.lib.uprise_claw_batch_reset(self.ffi.from_buffer("int32_t[]", a), self.ffi.from_buffer("uint8_t[]", r),
                                              n, self.ffi.from_buffer("int32_t[]", tau),
-                                             self.ffi.from_buffer("uint32_t[]", flags))
-            return tau, flags
+                                             self.ffi.from_buffer("uint32_t[]", flags),
+                                             self.ffi.from_buffer("int32_t[]", z), self.ffi.from_buffer("uint8_t[]", valid))
+            return (tau, flags, z, valid.astype(bool)) if state else (tau, flags)
         self.lib.uprise_claw_batch(self.ffi.from_buffer("int32_t[]", a), n,
                                    self.ffi.from_buffer("int32_t[]", tau), self.ffi.from_buffer("uint32_t[]", flags))
         return tau, flags

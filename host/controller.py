@@ -98,6 +98,16 @@ class StatefulLaw:
     def reset(self) -> None:
         self.z = self.thf = self.thfd = None
 
+    def torque_from(self, z, *inputs) -> float:
+        """One step's torque from a given observer state z (None: afresh), state unchanged:
+        the harness checks the C law's torque from the C law's own state."""
+        saved = (self.z, self.thf, self.thfd)
+        self.z = z
+        try:
+            return self(*inputs)
+        finally:
+            self.z, self.thf, self.thfd = saved
+
     def _clip(self, v, lim):
         return min(max(v, -lim), lim) if self.lib is SCALAR else np.clip(v, -lim, lim)
 

@@ -73,6 +73,16 @@ static void status_if_changed(void)
     }
 }
 
+/* A stateful law (UPRISE_LAW_STATEFUL: the disturbance observer) starts afresh after the safe
+ * state: at boot, after every step answered with a fault, at TIMEOUT. The harness replays the
+ * same rule (hil/runner.py). */
+static void law_reset(void)
+{
+#ifdef UPRISE_LAW_STATEFUL
+    uprise_law_reset();
+#endif
+}
+
 static void latch(uint8_t fault)
 {
     if (g.latched == UPRISE_FAULT_NONE) { /* keep the first cause: it is the one to debug */
@@ -100,6 +110,7 @@ void app_init(uint8_t boot_fault)
     if (boot_fault == UPRISE_FAULT_WATCHDOG || boot_fault == UPRISE_FAULT_HARDFAULT) {
         latch(boot_fault);
     }
+    law_reset();
     send_status(); /* announce boot (and any reset cause) at once */
 }
 
@@ -179,6 +190,9 @@ static void run_step(uint16_t seq, uint8_t cmd)
     drop_parts();
     uint8_t fault = app_fault();
     g.tau_cmd = (fault == UPRISE_FAULT_NONE) ? out.tau : 0;
+    if (fault != UPRISE_FAULT_NONE) {
+        law_reset();
+    }
     uprise_pack_torque(d, seq, flags, fault, g.tau_cmd);
     transport_send(UPRISE_ID_TORQUE, d, (uint8_t)UPRISE_FRAME_LEN);
     status_if_changed();
@@ -286,6 +300,7 @@ void app_on_tick(void)
             g.transient = (uint8_t)UPRISE_FAULT_TIMEOUT;
             g.tau_cmd = 0;
             drop_parts();
+            law_reset();
         }
     }
     g.status_ticks++;
