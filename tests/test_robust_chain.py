@@ -1,0 +1,138 @@
+"""The [law] options through the chain: generated fixed-point law (boundary layer, observer
+state), its reset, the firmware's safe state and the harness's stateful checks."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from codegen.generate import design, generate
+from hil import dut_host
+from hil.links import parse_link
+from hil.runner import RunOptions, Runner, load_law
+from host import claw
+from host.config import CONFIG_DIR, load_config
+from host.controller import make_controller
+from host.errors import UserError
+from host.scenario import load_scenario
+from host.sim import ClosedLoop, simulate
+
+from test_hil_e2e import PAUSE_S, StallingLink
+
+ROBUST = load_config(CONFIG_DIR / "robust.toml")
+PAPER = load_config()
+
+
+@pytest.fixture(scope="module")
+def law():
+    return claw.load(ROBUST)
+
+
+@pytest.mark.parametrize("overrides,arith,message", [
+    ({"preview": 0.3}, "fixed", r"law\.preview: the slope preview needs phi ahead"),
+    ({"theta_d_bandwidth": 5.0}, "fixed", r"law\.theta_d_bandwidth: the theta_d filter is in the float reference only"),
+    ({}, "float32", r"law\.observer_gain: the disturbance observer is generated in fixed point only"),
+])
+def test_generator_refuses_what_it_does_not_carry(overrides, arith, message):
+    cfg = ROBUST.replace(law=overrides) if overrides else ROBUST
+    with pytest.raises(UserError, match=message):
+        design(cfg, arith)
+
+
+def _trace_inputs(law, scenario, cfg):
+    tr = simulate(load_scenario(scenario, config=cfg))
+    cols = [tr[c] for c in ("x", "xdot", "theta_meas", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")]
+    return law.quantize(np.stack(cols, 1))
+
+
+def test_stateful_law_and_its_reset(law):
+    assert law.stateful and not claw.load(PAPER).stateful
+    raw = _trace_inputs(law, "robust-stabilize", ROBUST)[:3000]
+    whole, _ = law.step_batch(raw)
+    cut = np.zeros(len(raw), dtype=bool)
+    cut[1800] = True
+    tail, _ = law.step_batch(raw[1800:])
+    reset_mid, _ = law.step_batch(raw, cut)
+    np.testing.assert_array_equal(reset_mid[:1800], whole[:1800])
+    np.testing.assert_array_equal(reset_mid[1800:], tail)          # afresh after the reset
+    assert np.any(reset_mid[1800:] != whole[1800:])                 # the state mattered
+
+
+def test_c_torque_from_its_own_state_is_within_the_proven_bound(law):
+    raw = _trace_inputs(law, "robust-stabilize", ROBUST)
+    tau, _flags, z, valid = law.step_batch(raw, state=True)
+    assert valid[1:].all() and not valid[0]
+    ref = make_controller(ROBUST).scalar
+    phys = law.dequantize(raw)
+    zf = z.astype(float) * 2.0 ** -law.q_z
+    err = [abs(law.dequantize_tau(int(t)) - ref.torque_from(float(zz) if v else None, *p))
+           for t, zz, v, p in zip(tau[::7], zf[::7], valid[::7], phys[::7])]
+    assert max(err) <= law.error_bound
+    # the observer really works in the C law: |d_hat| reaches the friction + pulse level
+    d_hat = zf + 10.0 * phys[:, 1]
+    assert np.max(np.abs(d_hat)) > 1.5
+
+
+@pytest.mark.parametrize("scenario", ["robust-stabilize", "robust-terrain"])
+def test_fixed_law_closed_loop_tracks_the_float_law(law, scenario):
+    """Within 1 mm / 1 mrad (issue 13); robust-terrain with robust.toml: the C law has no
+    preview (robust-preview.toml is the float reference only)."""
+    sc = load_scenario(scenario, config=ROBUST)
+    ref = simulate(sc)
+    loop = ClosedLoop(sc)
+    law.reset()
+    scale = 2.0 ** -law.q_tau
+    while not loop.done:
+        tau, _ = law.step([int(v) for v in law.quantize(np.array(loop.observe().law_inputs()))])
+        loop.advance(tau * scale)
+    got = loop.trace()
+    assert np.max(np.abs(got["x"] - ref["x"])) < 1e-3
+    assert np.max(np.abs(got["theta"] - ref["theta"])) < 1e-3
+
+
+def test_boundary_layer_in_the_generated_law():
+    cfg = PAPER.replace(law={"boundary": 6.0})
+    c = claw.load(cfg)
+    assert not c.stateful
+    rng = np.random.default_rng(2)
+    phys = np.column_stack([rng.uniform(-2, 2, 400), rng.uniform(-1, 1, 400), rng.uniform(-0.6, 0.6, 400),
+                            rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), rng.uniform(-1, 1, 400),
+                            rng.uniform(-1, 1, 400), rng.uniform(-0.3, 0.3, 400)])
+    raw = c.quantize(phys)
+    tau, _ = c.step_batch(raw)
+    want = make_controller(cfg).torque(*c.dequantize(raw).T)
+    paper = make_controller(PAPER).torque(*c.dequantize(raw).T)
+    assert np.max(np.abs(c.dequantize_tau(tau) - want)) <= c.error_bound
+    assert np.max(np.abs(want - paper)) > 100 * c.error_bound        # Phi changed the law
+
+
+@pytest.fixture(scope="module")
+def robust_law_dir(tmp_path_factory):
+    return generate(ROBUST, tmp_path_factory.mktemp("robust-law"))
+
+
+def _run(robust_law_dir, steps, wrap=None):
+    sc = load_scenario("robust-stabilize")
+    law, _ = load_law(str(robust_law_dir), "on", sc.config)
+    options = RunOptions(steps=steps, reply_timeout=1.0, tolerance=law.tolerance, check_cffi=True, progress=False)
+    with dut_host.launch(link="pty", law_dir=robust_law_dir, config=sc.config) as spec:
+        with parse_link(spec) as lk:
+            runner = Runner(sc, wrap(lk) if wrap else lk, law, options, label="robust-stabilize")
+            return runner.run(), runner.trace.columns(sc)
+
+
+def test_firmware_runs_the_stateful_law_bit_exact(robust_law_dir):
+    rep, tr = _run(robust_law_dir, 3000)
+    assert rep["pass"], rep["failures"]
+    assert rep["cffi_check"]["checked"] == 3000 and rep["cffi_check"]["bit_mismatches"] == 0
+    assert rep["reference_check"]["violations"] == 0
+    ref = simulate(load_scenario("robust-stabilize"))
+    assert np.max(np.abs(tr["x"] - ref["x"][:3000])) < 1e-3
+
+
+def test_device_timeout_resets_the_law_and_the_harness_follows(robust_law_dir):
+    """Our pause makes the device time out (safe state: law reset); the replay must reset at
+    the same step, else the torques after it would not be bit-identical."""
+    rep, _ = _run(robust_law_dir, 600, wrap=lambda lk: StallingLink(lk, 300, PAUSE_S))
+    assert rep["pass"], rep["failures"]
+    assert rep["harness_stalls"] >= 1
+    assert rep["cffi_check"]["bit_mismatches"] == 0
