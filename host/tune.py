@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import math
 import os
 from concurrent.futures import ProcessPoolExecutor
 
@@ -52,8 +53,8 @@ def margin(name: str, value) -> float:
 
 
 def evaluate(overrides: dict) -> dict:
-    """Both scenarios with robust.toml plus overrides {section: {field: value}}; metrics by scenario."""
-    base = load_config(CONFIG_DIR / "robust.toml")
+    """Both scenarios with robust-preview.toml plus overrides {section: {field: value}}; metrics by scenario."""
+    base = load_config(CONFIG_DIR / "robust-preview.toml")
     cfg = base.replace(**overrides) if overrides else base
     out = {}
     for kind in ("stabilize", "terrain"):
@@ -79,34 +80,39 @@ def _candidates():
 
 
 def search(workers: int) -> None:
+    """Rank: the worst margin first (every target met with the most room), then the mean
+    margin (ties are common: the terrain error binds for most candidates)."""
     cands = list(_candidates())
-    best = None
+    ranked = []
     with ProcessPoolExecutor(workers) as pool:
         for ov, res in zip(cands, pool.map(evaluate, cands)):
             sc = scores(res)
             worst = min(sc.values())
+            mean = sum(sc.values()) / len(sc) if math.isfinite(worst) else float("-inf")
             flat = " ".join(f"{f}={v:g}" for sec in ov.values() for f, v in sec.items())
             vals = " ".join(f"{TARGETS[n][0]}={_cell(res[TARGETS[n][1]].get(TARGETS[n][0]), 4)}" for n in TARGETS)
-            print(f"{'MEETS' if worst >= 0 else '     '} margin {worst:+.3f}  {flat}  |  {vals}", flush=True)
-            if best is None or worst > best[0]:
-                best = (worst, flat)
-    print(f"best: margin {best[0]:+.3f}  {best[1]}")
+            print(f"{'MEETS' if worst >= 0 else '     '} margin {worst:+.3f} mean {mean:+.3f}  {flat}  |  {vals}",
+                  flush=True)
+            ranked.append((worst, mean, flat))
+    ranked.sort(key=lambda r: (r[0], r[1]), reverse=True)
+    print(f"{sum(1 for r in ranked if r[0] >= 0)} of {len(ranked)} candidates meet every target; best five:")
+    for worst, mean, flat in ranked[:5]:
+        print(f"  margin {worst:+.3f} mean {mean:+.3f}  {flat}")
 
 
 ABLATION = [   # (label, config file, overrides on it)
     ("paper gains (paper.toml)", "paper", {}),
     ("paper + epsilon 2.5 (retune alone)", "paper", {"controller": {"epsilon": 2.5}}),
     ("paper + observer (L = 10)", "paper", {"law": {"observer_gain": 10.0}}),
-    ("paper + observer + theta_d filter 5 rad/s", "paper", {"law": {"observer_gain": 10.0, "theta_d_bandwidth": 5.0}}),
-    ("... + preview 0.3 s", "paper", {"law": {"observer_gain": 10.0, "theta_d_bandwidth": 5.0, "preview": 0.3}}),
-    ("... + epsilon 2.5", "paper", {"controller": {"epsilon": 2.5},
-                                    "law": {"observer_gain": 10.0, "theta_d_bandwidth": 5.0, "preview": 0.3}}),
-    ("robust.toml (... + boundary 6)", "robust", {}),
-    ("robust without the observer", "robust", {"law": {"observer_gain": 0.0}}),
-    ("robust without the theta_d filter", "robust", {"law": {"theta_d_bandwidth": 0.0}}),
-    ("robust without the preview", "robust", {"law": {"preview": 0.0}}),
-    ("robust without the boundary layer", "robust", {"law": {"boundary": 1.0}}),
-    ("robust with epsilon 1 (paper)", "robust", {"controller": {"epsilon": 1.0}}),
+    ("paper + observer + preview 0.3 s", "paper", {"law": {"observer_gain": 10.0, "preview": 0.3}}),
+    ("... + epsilon 2.5", "paper", {"controller": {"epsilon": 2.5}, "law": {"observer_gain": 10.0, "preview": 0.3}}),
+    ("... + boundary 6 = robust-preview.toml", "robust-preview", {}),
+    ("robust.toml (no preview: what the C law carries)", "robust", {}),
+    ("robust-preview without the observer", "robust-preview", {"law": {"observer_gain": 0.0}}),
+    ("robust-preview without the boundary layer", "robust-preview", {"law": {"boundary": 1.0}}),
+    ("robust-preview with epsilon 1 (paper)", "robust-preview", {"controller": {"epsilon": 1.0}}),
+    ("robust-preview + theta_d filter 5 rad/s", "robust-preview", {"law": {"theta_d_bandwidth": 5.0}}),
+    ("robust-preview + theta_d filter 10 rad/s", "robust-preview", {"law": {"theta_d_bandwidth": 10.0}}),
 ]
 
 

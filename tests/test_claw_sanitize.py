@@ -32,6 +32,8 @@ SCRIPT = textwrap.dedent("""
     law.step_batch(rng.integers(-2**31, 2**31, size=(20000, 8)).astype(np.int32))
     edge = np.array([-2**31, -2**31 + 1, -1, 0, 1, 2**31 - 1], dtype=np.int64)
     law.step_batch(rng.choice(edge, size=(20000, 8)).astype(np.int32))
+    if law.stateful:
+        law.step_batch(raw, rng.random(20000) < 0.01)
     for p in law.manifest["probes"]:
         a = law.manifest["approximations"].get(p["name"], {})
         lo, hi = a.get("raw_min", 0), a.get("raw_max", 2**31 - 1)
@@ -59,6 +61,18 @@ def test_law_under_sanitizers(tmp_path, arith):
     from codegen.generate import generate
 
     d = generate(load_config(), tmp_path / arith, arith, proto=False)
+    r = _run(d)
+    assert r.returncode == 0 and "SANITIZED-OK" in r.stdout, r.stderr[-3000:]
+
+
+def test_stateful_law_under_sanitizers(tmp_path):
+    """robust.toml: the observer's state carries across the rows of every batch above (random
+    and edge inputs drive z into its clamps), plus resets in the middle."""
+    from codegen.generate import generate
+    from host.config import CONFIG_DIR
+
+    d = generate(load_config(CONFIG_DIR / "robust.toml"), tmp_path / "robust", "fixed", proto=False)
+    assert "UPRISE_LAW_STATEFUL" in (d / "uprise_law.h").read_text()
     r = _run(d)
     assert r.returncode == 0 and "SANITIZED-OK" in r.stdout, r.stderr[-3000:]
 
