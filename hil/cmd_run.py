@@ -335,11 +335,12 @@ def _run(args, scenario) -> int:
         print(f"  bus: {_bus_text(rep['bus'])}")
     if args.plot:
         from host.plots import plot_scenario
-        from host.sim import simulate
+        from host.sim import paper_law_beside, simulate
 
         paths = plot_run(runner, args.plot)
-        if runner.done:   # the paper's figures of this closed loop, next to the float run
-            traces = {f"HIL {args.dut}": runner.trace.columns(scenario), "float reference": simulate(scenario)}
+        if runner.done:   # the paper's figures of this closed loop, next to the float run (and the paper law)
+            traces = {f"HIL {args.dut}": runner.trace.columns(scenario), "float reference": simulate(scenario),
+                      **paper_law_beside(scenario)}
             paths += plot_scenario(scenario, traces, Path(args.plot) / f"{args.dut}-{scenario.name}")
         for p in paths:
             print(f"  plot: {p}")

@@ -110,8 +110,12 @@ def run(args) -> int:
     if args.plot:
         from host.plots import plot_scenario
 
+        from host.sim import paper_law_beside
+
         other = "ss" if args.controller == "tss" else "tss"
-        traces = {args.controller.upper(): tr, other.upper(): simulate(sc, other)}
+        beside = paper_law_beside(sc)     # a [law] variant: the paper law beside it, not SS
+        traces = {args.controller.upper() + (" (robust law)" if beside else ""): tr,
+                  **(beside or {other.upper(): simulate(sc, other)})}
         for p in plot_scenario(sc, traces, Path(args.plot)):
             print(f"  wrote {p}")
     return 0

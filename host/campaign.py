@@ -30,10 +30,11 @@ PARAMS = ("m_w", "m_p", "i_w", "i_p", "c_f")
 LAWS = ("float", "c")
 
 #: the issue's robustness targets: (metric, bound, sense) per scenario kind; "max": value <= bound
+#: (peak_abs_theta: below envelope.theta = 1.0 rad, where the firmware latches FALL)
 TARGETS = {
     "stabilize": {"settling_time_x": (2.5, "max"), "pulse_min_theta_err": (-0.17, "min"),
-                  "peak_abs_tau": (5.0, "max")},
-    "terrain": {"max_abs_x_err": (0.2, "max"), "peak_abs_tau": (5.0, "max")},
+                  "peak_abs_tau": (5.0, "max"), "peak_abs_theta": (1.0, "max")},
+    "terrain": {"max_abs_x_err": (0.2, "max"), "peak_abs_tau": (5.0, "max"), "peak_abs_theta": (1.0, "max")},
 }
 
 
@@ -96,6 +97,7 @@ def run_variant(scenario: str, config: str | None, variant: Variant, law: str = 
         from host import claw
 
         c = claw.load(sc.config)
+        c.reset()                      # a stateful law: its state is per process (static in the C)
         scale = 2.0 ** -c.q_tau
 
         def torque(o):

@@ -46,6 +46,7 @@ def stabilize(tr: dict, scenario) -> dict:
         "overshoot_x_pct": float(100.0 * max(0.0, np.max((x[before] - x_d[before]) / step))),
         "peak_abs_tau": float(np.max(np.abs(tr["tau"]))),
         "tau_tv_per_s": torque_variation(tr),
+        "peak_abs_theta": float(np.max(np.abs(tr["theta"]))),
         "steady_x_error": float(abs(x[before][-1] - x_d[before][-1])) if before.any() else None,
         "steady_theta": float(tr["theta"][before][-1]) if before.any() else None,
         "steady_tau": float(tr["tau"][before][-1]) if before.any() else None,
@@ -87,6 +88,7 @@ def terrain(tr: dict, scenario) -> dict:
         "peak_abs_tau": float(np.max(np.abs(tr["tau"]))),
         "rms_tau": float(np.sqrt(np.mean(tr["tau"] ** 2))),
         "tau_tv_per_s": torque_variation(tr),
+        "peak_abs_theta": float(np.max(np.abs(tr["theta"]))),
         "segments": segs,
     }
 

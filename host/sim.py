@@ -187,6 +187,20 @@ def simulate(scenario, controller: str = "tss", progress: bool | None = False) -
     return run_loop(ClosedLoop(scenario), lambda o: law(*o.law_inputs()), progress)
 
 
+def paper_law_beside(scenario) -> dict[str, dict]:
+    """{"paper gains": trace} of the scenario with the paper's configuration, for plots of a
+    scenario whose configuration has [law] options (the variant beside the paper law); {}
+    otherwise or when the paper law lets the robot fall."""
+    if not scenario.config.law.enabled:
+        return {}
+    from host.config import load_config
+
+    try:
+        return {"paper gains": simulate(replace(scenario, config=load_config()))}
+    except PlantLeftDomain:
+        return {}
+
+
 # ---------------------------------------------------------------------------------------
 # Batch engine: N variants as numpy arrays, same equations (lib = ARRAY).
 

@@ -32,6 +32,8 @@ TARGETS = {
     "4.2 max x err": ("max_abs_x_err", "terrain", 0.05, "max"),
     "4.2 peak tau": ("peak_abs_tau", "terrain", 5.0, "max"),
     "4.2 tau TV": ("tau_tv_per_s", "terrain", 1.3 * TV_PAPER["terrain"], "max"),
+    # not in the table: the firmware latches FALL beyond envelope.theta = 1.0 rad
+    "4.1 peak theta": ("peak_abs_theta", "stabilize", 1.0, "max"),
 }
 
 GRID = {   # the search of docs/robust-law.md
@@ -102,11 +104,11 @@ def search(workers: int) -> None:
 
 ABLATION = [   # (label, config file, overrides on it)
     ("paper gains (paper.toml)", "paper", {}),
-    ("paper + epsilon 2.5 (retune alone)", "paper", {"controller": {"epsilon": 2.5}}),
+    ("paper + epsilon 2 (retune alone)", "paper", {"controller": {"epsilon": 2.0}}),
     ("paper + observer (L = 10)", "paper", {"law": {"observer_gain": 10.0}}),
     ("paper + observer + preview 0.3 s", "paper", {"law": {"observer_gain": 10.0, "preview": 0.3}}),
-    ("... + epsilon 2.5", "paper", {"controller": {"epsilon": 2.5}, "law": {"observer_gain": 10.0, "preview": 0.3}}),
-    ("... + boundary 6 = robust-preview.toml", "robust-preview", {}),
+    ("... + epsilon 2", "paper", {"controller": {"epsilon": 2.0}, "law": {"observer_gain": 10.0, "preview": 0.3}}),
+    ("... + boundary 3 = robust-preview.toml", "robust-preview", {}),
     ("robust.toml (no preview: what the C law carries)", "robust", {}),
     ("robust-preview without the observer", "robust-preview", {"law": {"observer_gain": 0.0}}),
     ("robust-preview without the boundary layer", "robust-preview", {"law": {"boundary": 1.0}}),
