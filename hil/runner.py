@@ -475,8 +475,8 @@ class Runner:
 
     def _law_resets(self, tr: Trace, idx, fault):
         """Where the device reset a stateful law (firmware/app/app.c): before the first step,
-        after every step answered with a fault, and after a TIMEOUT (its STATUS comes before
-        the next TORQUE). One flag per replied step; None for a stateless law."""
+        after every step answered with a fault, and at a TIMEOUT. One flag per replied step;
+        None for a stateless law."""
         import numpy as np
 
         if not self.ctl.stateful:
@@ -484,10 +484,11 @@ class Runner:
         r = np.zeros(len(idx), dtype=bool)
         r[0] = True
         r[1:] = fault[:-1] != 0
-        t_rx = tr.t_rx[idx]
-        for _step, kind, a, _b, t in tr.events:
+        # A TIMEOUT fires between two COMMITs: its STATUS precedes the TORQUE of the step whose
+        # COMMIT came late, so it is read while the loop waits for that step (the event's step).
+        for step, kind, a, _b, _t in tr.events:
             if kind == EV_STATUS and (a & 0xFF) == self._timeout_code:
-                j = int(np.searchsorted(t_rx, t, side="right"))
+                j = int(np.searchsorted(idx, step, side="left"))
                 if j < len(r):
                     r[j] = True
         return r

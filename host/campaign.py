@@ -206,10 +206,12 @@ def plot_histograms(report: dict, out: Path) -> list[Path]:
     axes = np.atleast_1d(axes)
     for ax, (key, (bound, sense)) in zip(axes, targets.items()):
         for fr in report["frictions"]:
-            vals = [r["metrics"][key] for r in report["results"]
-                    if r["friction"] == fr and "metrics" in r and r["metrics"].get(key) is not None]
+            runs = [r for r in report["results"] if r["friction"] == fr]
+            vals = [r["metrics"][key] for r in runs if "metrics" in r and r["metrics"].get(key) is not None]
+            missing = len(runs) - len(vals)          # never settled, or fell
+            label = f"{fr} ({len(vals)}" + (f"; {missing} never/fell)" if missing else ")")
             if vals:
-                ax.hist(vals, bins=min(30, max(5, len(vals) // 2)), alpha=0.6, label=f"{fr} ({len(vals)})")
+                ax.hist(vals, bins=min(30, max(5, len(vals) // 2)), alpha=0.6, label=label)
         ax.axvline(bound, color="k", ls="--", lw=1, label=f"target {'<=' if sense == 'max' else '>='} {bound:g}")
         ax.set_xlabel(key)
         ax.set_ylabel("runs")
