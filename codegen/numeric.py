@@ -829,6 +829,7 @@ def observer_design(b: "Builder", cfg, k, qin: dict, q_tau: int, R1: Node, R2: N
         "if (uprise_obs_valid == 0u) {",
         "    uprise_obs_z = (int32_t)(-ob_lx);   /* fresh start: d_hat = 0 */",
         "    uprise_obs_valid = 1u;",
+        "    flags |= UPRISE_FLAG_FRESH;   /* tells the harness where the device reset */",
         "}",
         f"int64_t ob_d = {align('uprise_obs_z', qz, q_tau).replace('uprise_obs_z', '(uprise_obs_z + ob_lx)') if False else ''}".rstrip(),
     ]

@@ -124,6 +124,7 @@ def load_law(law_dir: str | None, want_cffi: str = "auto", cfg=None, also_accept
 
 # Event kinds, the same codes as hil/engine/engine_api.h (EV_*): both loops record them.
 EV_STATUS, EV_BAD_FRAME, EV_STALE_SEQ, EV_NO_REPLY, EV_OVERRUN, EV_BAD_PACKET = 1, 2, 3, 4, 5, 6
+FLAG_FRESH = 1 << 4      # UPRISE_FLAG_FRESH of a stateful law (codegen/templates/uprise_law.h.j2)
 #: a correct device reports TIMEOUT no earlier than (ticks - 1) periods after the COMMIT it
 #: last saw; this much slack covers the difference between its clock and ours
 CLOCK_SLACK = 0.01
@@ -413,7 +414,7 @@ class Runner:
         # (b) the same C through cffi, fed the same raw inputs: bit for bit. A reply with a
         # fault carries tau = 0 whatever the law says; its flags are the law's when the law
         # ran (a latched FALL/ENVELOPE/OVERFLOW), and 0 when it did not (INCOMPLETE ...).
-        resets = self._law_resets(tr, idx, fault) if len(idx) else None
+        resets = self._law_resets(tr, idx, fault, flags) if len(idx) else None
         z_c = None
         if self.law.claw is not None and self.opt.check_cffi and len(idx):
             if resets is not None and self.law.claw.stateful:
@@ -427,7 +428,7 @@ class Runner:
             exp_tau = np.where(fault == 0, exp_tau, tau_raw)      # faults: tau = 0 checked below
             bad = (exp_tau != tau_raw) | (exp_flags != flags)
             st.bit_checked = len(idx)
-            st.bit_mismatches = int(bad.sum())
+            st.bit_mismatches += int(bad.sum())
             for j in np.flatnonzero(bad)[:10]:
                 self._event(int(idx[j]), "bit_mismatch",
                             f"tau raw {int(tau_raw[j])} flags 0x{int(flags[j]):02x}, cffi law gives "
@@ -473,25 +474,34 @@ class Runner:
             self._event(m, "abort", st.aborted)
         st.events.sort(key=lambda e: e["step"])
 
-    def _law_resets(self, tr: Trace, idx, fault):
-        """Where the device reset a stateful law (firmware/app/app.c): before the first step,
-        after every step answered with a fault, and at a TIMEOUT. One flag per replied step;
-        None for a stateless law."""
+    def _law_resets(self, tr: Trace, idx, fault, flags):
+        """Where the device reset a stateful law: the steps whose TORQUE carries the law's
+        FRESH flag (the observer started afresh there). The firmware resets at boot, after
+        every step answered with a fault and at TIMEOUT (firmware/app/app.c); a FRESH step
+        none of these explains (first step, previous replied step with a fault or missing,
+        a TIMEOUT STATUS read at this step or the one before: where it lands among the
+        replies depends on the link's timing) is a device that reset on its own: counted
+        as a bit mismatch. One flag per replied step; None for a stateless law."""
         import numpy as np
 
         if not self.ctl.stateful:
             return None
-        r = np.zeros(len(idx), dtype=bool)
-        r[0] = True
-        r[1:] = fault[:-1] != 0
-        # A TIMEOUT fires between two COMMITs: its STATUS precedes the TORQUE of the step whose
-        # COMMIT came late, so it is read while the loop waits for that step (the event's step).
+        fresh = (flags.astype(np.uint32) & FLAG_FRESH) != 0
+        ok = np.zeros(len(idx), dtype=bool)
+        ok[0] = True
+        ok[1:] = (fault[:-1] != 0) | (np.diff(idx) > 1)
         for step, kind, a, _b, _t in tr.events:
             if kind == EV_STATUS and (a & 0xFF) == self._timeout_code:
-                j = int(np.searchsorted(idx, step, side="left"))
-                if j < len(r):
-                    r[j] = True
-        return r
+                for s in (step, step + 1):
+                    j = int(np.searchsorted(idx, s, side="left"))
+                    if j < len(ok) and idx[j] == s:
+                        ok[j] = True
+        for j in np.flatnonzero(fresh & ~ok)[:10]:
+            self._event(int(idx[j]), "bit_mismatch", "the law's state started afresh (FRESH) with no fault, "
+                                                     "missing reply or TIMEOUT before it")
+        self.stats.bit_mismatches += int(np.sum(fresh & ~ok))
+        fresh[0] = True
+        return fresh
 
     def _stateful_reference(self, raw, resets, z_c=None):
         """The float reference's torques over the replied steps in order. With z_c (the C law's

@@ -8,7 +8,7 @@ import pytest
 from codegen.generate import design, generate
 from hil import dut_host
 from hil.links import parse_link
-from hil.runner import RunOptions, Runner, load_law
+from hil.runner import FLAG_FRESH, RunOptions, Runner, load_law
 from host import claw
 from host.config import CONFIG_DIR, load_config
 from host.controller import make_controller
@@ -117,12 +117,15 @@ def _run(robust_law_dir, steps, wrap=None):
     with dut_host.launch(link="pty", law_dir=robust_law_dir, config=sc.config) as spec:
         with parse_link(spec) as lk:
             runner = Runner(sc, wrap(lk) if wrap else lk, law, options, label="robust-stabilize")
-            return runner.run(), runner.trace.columns(sc)
+            rep = runner.run()
+            fresh = np.flatnonzero((runner.trace.flags[:runner.trace.steps].astype(int) & FLAG_FRESH) != 0)
+            return rep, runner.trace.columns(sc), fresh
 
 
 def test_firmware_runs_the_stateful_law_bit_exact(robust_law_dir):
-    rep, tr = _run(robust_law_dir, 3000)
+    rep, tr, fresh = _run(robust_law_dir, 3000)
     assert rep["pass"], rep["failures"]
+    assert fresh.tolist() == [0]                  # started afresh once, at the first step
     assert rep["cffi_check"]["checked"] == 3000 and rep["cffi_check"]["bit_mismatches"] == 0
     assert rep["reference_check"]["violations"] == 0
     ref = simulate(load_scenario("robust-stabilize"))
@@ -132,7 +135,37 @@ def test_firmware_runs_the_stateful_law_bit_exact(robust_law_dir):
 def test_device_timeout_resets_the_law_and_the_harness_follows(robust_law_dir):
     """Our pause makes the device time out (safe state: law reset); the replay must reset at
     the same step, else the torques after it would not be bit-identical."""
-    rep, _ = _run(robust_law_dir, 600, wrap=lambda lk: StallingLink(lk, 300, PAUSE_S))
+    rep, _, fresh = _run(robust_law_dir, 600, wrap=lambda lk: StallingLink(lk, 300, PAUSE_S))
     assert rep["pass"], rep["failures"]
     assert rep["harness_stalls"] >= 1
     assert rep["cffi_check"]["bit_mismatches"] == 0
+    # the device did reset in its safe state (its TORQUE says FRESH right after our pause)
+    assert fresh[0] == 0 and 299 in fresh.tolist(), fresh
+
+
+class _Stats:
+    bit_mismatches = 0
+
+
+def _resets(idx, fault, flags, events=()):
+    """Runner._law_resets on a recorded run (no device needed)."""
+    from types import SimpleNamespace
+
+    r = Runner.__new__(Runner)
+    r.ctl, r.stats, r._timeout_code = make_controller(ROBUST), _Stats(), 3
+    seen = []
+    r._event = lambda step, kind, text: seen.append((step, kind))
+    tr = SimpleNamespace(events=list(events))
+    mask = r._law_resets(tr, np.array(idx), np.array(fault), np.array(flags, dtype=np.uint8))
+    return mask.tolist(), r.stats.bit_mismatches, seen
+
+
+def test_replay_resets_where_the_device_says_and_only_where_that_is_explained():
+    F = FLAG_FRESH
+    # first step; after a faulted reply; after a missing reply; after a TIMEOUT STATUS at step 6
+    mask, bad, _ = _resets([0, 1, 2, 3, 5, 6, 7], [0, 1, 0, 0, 0, 0, 0], [F, 0, F, 0, F, 0, F],
+                           events=[(6, 1, 3, 0, 0.0)])
+    assert mask == [True, False, True, False, True, False, True] and bad == 0
+    # a FRESH nothing explains: the device reset on its own
+    mask, bad, seen = _resets([0, 1, 2, 3], [0, 0, 0, 0], [F, 0, F, 0])
+    assert bad == 1 and seen == [(2, "bit_mismatch")]
