@@ -778,7 +778,7 @@ def observer_design(b: "Builder", cfg, k, qin: dict, q_tau: int, R1: Node, R2: N
     are emitted by the template after the torque (``tail``)."""
     w = cfg.law
     L, D, T = w.observer_gain, w.observer_limit, cfg.rate.control_dt
-    zlim = D + L * cfg.envelope.xdot * 2.0 ** 0          # |xdot| <= envelope.xdot (checked on entry)
+    zlim = D + L * cfg.envelope.xdot                     # |xdot| <= envelope.xdot (checked on entry)
     u_max = cfg.limits.torque + D
     cR1 = b.mul(R1, b.const(k.c), "obcR1")
     bR2 = b.mul(bb, R2, "obbR2")
@@ -824,6 +824,12 @@ def observer_design(b: "Builder", cfg, k, qin: dict, q_tau: int, R1: Node, R2: N
     zlim_raw = int(math.floor(zlim * 2.0 ** qz))
     d_raw = int(math.floor(D * 2.0 ** q_tau))
     lx = f"{rshift(f'(int64_t)in->xdot * (int64_t){c_int(L_raw)}', s_lx)}"
+    # d_hat in Q_tau from z + L xdot in Q_z (|z + L xdot| <= 2 zlim: int64)
+    dsum = "((int64_t)uprise_obs_z + ob_lx)"
+    if q_tau >= qz:
+        dexpr = f"({dsum} * ((int64_t)1 << {q_tau - qz}))" if q_tau > qz else dsum
+    else:
+        dexpr = f"({rshift(dsum, qz - q_tau)})"
     tail_pre = [
         f"const int64_t ob_lx = {lx};   /* L xdot, Q{qz} */",
         "if (uprise_obs_valid == 0u) {",
@@ -831,15 +837,8 @@ def observer_design(b: "Builder", cfg, k, qin: dict, q_tau: int, R1: Node, R2: N
         "    uprise_obs_valid = 1u;",
         "    flags |= UPRISE_FLAG_FRESH;   /* tells the harness where the device reset */",
         "}",
-        f"int64_t ob_d = {align('uprise_obs_z', qz, q_tau).replace('uprise_obs_z', '(uprise_obs_z + ob_lx)') if False else ''}".rstrip(),
+        f"int64_t ob_d = {dexpr};   /* d_hat, Q{q_tau} */",
     ]
-    # d_hat in Q_tau from z + L xdot in Q_z (|z + L xdot| <= 2 zlim: int64)
-    dsum = "((int64_t)uprise_obs_z + ob_lx)"
-    if q_tau >= qz:
-        dexpr = f"({dsum} * ((int64_t)1 << {q_tau - qz}))" if q_tau > qz else dsum
-    else:
-        dexpr = f"({rshift(dsum, qz - q_tau)})"
-    tail_pre[-1] = f"int64_t ob_d = {dexpr};   /* d_hat, Q{q_tau} */"
     tail_pre += [f"if (ob_d > {d_raw}) {{", f"    ob_d = {d_raw};", f"}} else if (ob_d < -{d_raw}) {{",
                  f"    ob_d = -{d_raw};", "}"]
     tail_post = [
