@@ -95,6 +95,11 @@ class StatefulLaw:
         self.wf, self.preview = w.theta_d_bandwidth, w.preview
         self.reset()
 
+    @property
+    def has_state(self) -> bool:
+        """False for a boundary layer alone: then every call is independent (pure)."""
+        return self.L > 0 or self.wf > 0
+
     def reset(self) -> None:
         self.z = self.thf = self.thfd = None
 
@@ -173,6 +178,10 @@ class Controller:
         args = (x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi)
         if all(isinstance(v, (int, float)) for v in args):
             return self.scalar(*(float(v) for v in args))
+        if self.stateful and self._array.has_state:
+            # a batch of unrelated states has no step order: the observer/filter state is meaningless
+            raise UserError(f"{self.cfg.source}: the law has state (law.observer_gain or law.theta_d_bandwidth): "
+                            f"evaluate it step by step (host.controller.StatefulLaw), not on a batch of states")
         return self._array(*(np.asarray(v, dtype=float) for v in args))
 
 

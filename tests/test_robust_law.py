@@ -9,7 +9,7 @@ import pytest
 from host import metrics
 from host.config import CONFIG_DIR, DEFAULT_CONFIG, from_mapping, load_config
 from host.controller import StatefulLaw, make_controller, make_law
-from host.errors import ConfigError
+from host.errors import ConfigError, UserError
 from host.model import ARRAY
 from host.scenario import load_scenario
 from host.sim import ClosedLoop, run_loop, simulate
@@ -160,3 +160,12 @@ def test_paper_gains_on_the_dissipative_plant_miss_them():
     m = metrics.compute(simulate(sc), sc)
     assert m["tau_tv_per_s"] == pytest.approx(TV_PAPER["stabilize"], abs=0.05)
     assert m["pulse_min_theta_err"] < -0.4 and m["settling_time_x"] > 3.0
+
+
+def test_batch_of_unrelated_states_is_refused_for_a_law_with_state():
+    import numpy as np
+
+    args = [np.zeros(3)] * 7 + [np.full(3, 0.1)]
+    with pytest.raises(UserError, match=r"the law has state .* not on a batch of states"):
+        make_controller(ROBUST).torque(*args)
+    make_controller(PAPER.replace(law={"boundary": 3.0})).torque(*args)     # no state: fine
