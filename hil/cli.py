@@ -13,6 +13,7 @@ SUBCOMMANDS = [
     "hil.commands.sim",       # hil sim: the float reference alone
     "hil.commands.run",       # hil run: closed loop against a device under test
     "hil.commands.vcan_run",  # hil vcan-run: a command with a working SocketCAN vcan0
+    "hil.commands.campaign",  # hil campaign: a scenario over plant variations
 ]
 
 

@@ -23,6 +23,7 @@ from hil.codec import LAW_INPUTS, Codec, Status, StatusE2E
 from hil.links import Link, LinkError
 from codegen.manifest import read_manifest
 from hil.trace import Trace
+from host import signals
 from host.errors import UserError
 
 DEFAULT_TOLERANCE = 1e-3   # N*m, when the manifest gives no error bound
@@ -107,6 +108,7 @@ def load_law(law_dir: str | None, want_cffi: str = "auto", cfg=None, also_accept
 
 # Event kinds, the same codes as hil/engine/engine_api.h (EV_*): both loops record them.
 EV_STATUS, EV_BAD_FRAME, EV_STALE_SEQ, EV_NO_REPLY, EV_OVERRUN, EV_BAD_PACKET = 1, 2, 3, 4, 5, 6
+FLAG_FRESH = signals.FLAG["FRESH"]   # UPRISE_FLAG_FRESH of a stateful law (host/signals.py)
 #: a correct device reports TIMEOUT no earlier than (ticks - 1) periods after the COMMIT it
 #: last saw; this much slack covers the difference between its clock and ours
 CLOCK_SLACK = 0.01
@@ -401,15 +403,21 @@ class Runner:
         # (b) the same C through cffi, fed the same raw inputs: bit for bit. A reply with a
         # fault carries tau = 0 whatever the law says; its flags are the law's when the law
         # ran (a latched FALL/ENVELOPE/OVERFLOW), and 0 when it did not (INCOMPLETE ...).
+        resets = self._law_resets(tr, idx, fault, flags) if len(idx) else None
+        z_c = None
         if self.law.claw is not None and self.opt.check_cffi and len(idx):
-            exp_tau, exp_flags = self.law.claw.step_batch(raw)
+            if resets is not None and self.law.claw.stateful:
+                exp_tau, exp_flags, zr, zv = self.law.claw.step_batch(raw, resets, state=True)
+                z_c = [float(v) * 2.0 ** -self.law.claw.q_z if ok_ else None for v, ok_ in zip(zr.tolist(), zv.tolist())]
+            else:
+                exp_tau, exp_flags = self.law.claw.step_batch(raw)
             exp_flags = (exp_flags & 0xFF).astype(np.uint8)
             ran = (fault == 0) | np.isin(fault, self._law_ran_codes)
             exp_flags = np.where(ran, exp_flags, 0)
             exp_tau = np.where(fault == 0, exp_tau, tau_raw)      # faults: tau = 0 checked below
             bad = (exp_tau != tau_raw) | (exp_flags != flags)
             st.bit_checked = len(idx)
-            st.bit_mismatches = int(bad.sum())
+            st.bit_mismatches += int(bad.sum())
             for j in np.flatnonzero(bad)[:10]:
                 self._event(int(idx[j]), "bit_mismatch",
                             f"tau raw {int(tau_raw[j])} flags 0x{int(flags[j]):02x}, cffi law gives "
@@ -434,7 +442,10 @@ class Runner:
         if ok.any():
             scale = np.array([2.0 ** -self.law.qformats[key] for key in LAW_INPUTS])
             phys = raw[ok].astype(float) * scale
-            tau_ref = np.asarray(self.ctl.torque(*phys.T), dtype=float)
+            if self.ctl.stateful:       # the same stateful law, from the C law's state at each step
+                tau_ref = self._stateful_reference(raw, resets, z_c)[ok]
+            else:
+                tau_ref = np.asarray(self.ctl.torque(*phys.T), dtype=float)
             tau_dev = tau_raw[ok].astype(float) * 2.0 ** -self.law.qformats["tau"]
             err = np.abs(tau_dev - tau_ref)
             st.n_err = len(err)
@@ -451,6 +462,59 @@ class Runner:
         if st.aborted:
             self._event(m, "abort", st.aborted)
         st.events.sort(key=lambda e: e["step"])
+
+    def _law_resets(self, tr: Trace, idx, fault, flags):
+        """Where the device reset a stateful law: the steps whose TORQUE carries the law's
+        FRESH flag (the observer started afresh there). The firmware resets at boot, after
+        every step answered with a fault and at TIMEOUT (firmware/app/app.c); a FRESH step
+        none of these explains (first step, previous replied step with a fault or missing,
+        a TIMEOUT STATUS read at this step or the one before: where it lands among the
+        replies depends on the link's timing) is a device that reset on its own: counted
+        as a bit mismatch. One flag per replied step; None for a stateless law."""
+        import numpy as np
+
+        if not self.ctl.stateful:
+            return None
+        fresh = (flags.astype(np.uint32) & FLAG_FRESH) != 0
+        ok = np.zeros(len(idx), dtype=bool)
+        ok[0] = True
+        ok[1:] = (fault[:-1] != 0) | (np.diff(idx) > 1)
+        for step, kind, a, _b, _t in tr.events:
+            if kind == EV_STATUS and (a & 0xFF) == self._timeout_code:
+                for s in (step, step + 1):
+                    j = int(np.searchsorted(idx, s, side="left"))
+                    if j < len(ok) and idx[j] == s:
+                        ok[j] = True
+        for j in np.flatnonzero(fresh & ~ok)[:10]:
+            self._event(int(idx[j]), "bit_mismatch", "the law's state started afresh (FRESH) with no fault, "
+                                                     "missing reply or TIMEOUT before it")
+        self.stats.bit_mismatches += int(np.sum(fresh & ~ok))
+        fresh[0] = True
+        return fresh
+
+    def _stateful_reference(self, raw, resets, z_c=None):
+        """The float reference's torques over the replied steps in order. With z_c (the C law's
+        observer state before each step, from the cffi replay) each step starts from that
+        state: the proven per-step bound then applies. (A replay of recorded inputs does not
+        close the observer's loop through the plant: two laws that each round a little
+        differently drift apart linearly there, 1.9e-8 N m per step measured; in closed loop
+        they stay within 1e-7 m, tests/test_robust_chain.py.) Without it (no cffi check) the
+        float law runs on its own state, reset as the device."""
+        import numpy as np
+
+        scale = [2.0 ** -self.law.qformats[key] for key in LAW_INPUTS]
+        law = self.ctl.scalar
+        law.reset()
+        out = np.empty(len(raw))
+        for j, row in enumerate(raw.tolist()):
+            phys = [v * s for v, s in zip(row, scale)]
+            if z_c is not None:
+                out[j] = law.torque_from(z_c[j], *phys)
+                continue
+            if resets[j]:
+                law.reset()
+            out[j] = law(*phys)
+        return out
 
     def _analyse_events(self, tr: Trace) -> None:
         """STATUS, bad frames, stale replies and overruns as the loop recorded them."""

@@ -58,7 +58,11 @@ FLAGS: dict[str, tuple[int, str]] = {
     "REJECTED": (1 << 2, "an input is INT32_MIN, the wire's \"no value\": tau = 0"),
     "OVERFLOW": (1 << 3, "an internal saturating operation clipped"),
 }
-FLAG = {name: bit for name, (bit, _doc) in FLAGS.items()}
+#: Flags that only a stateful law (law.observer_gain > 0, docs/robust-law.md) defines and sets.
+STATEFUL_FLAGS: dict[str, tuple[int, str]] = {
+    "FRESH": (1 << 4, "the observer started afresh at this step (after a reset)"),
+}
+FLAG = {name: bit for name, (bit, _doc) in {**FLAGS, **STATEFUL_FLAGS}.items()}
 
 NAMES: tuple[str, ...] = tuple(s.name for s in INPUTS)       # uprise_law_in_t order
 ALL: tuple[Signal, ...] = (*INPUTS, OUTPUT)
