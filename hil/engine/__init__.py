@@ -46,6 +46,7 @@ def render_plant(cfg, friction: str) -> str:
     """plant.h for one configuration and friction mode (host.model.Coeffs, repr-exact)."""
     import jinja2
 
+    from host import signals
     from host.model import Coeffs, friction_sign
 
     k = Coeffs.of(cfg.plant)
@@ -54,7 +55,7 @@ def render_plant(cfg, friction: str) -> str:
     return env.get_template("plant.h.j2").render(
         source=f"[plant] of {getattr(cfg, 'source', 'the configuration')}", friction=friction,
         a=repr(k.a), c=repr(k.c), mpl=repr(k.mpl), mplg=repr(k.mplg), mg=repr(k.mg), r=repr(k.r),
-        cfs=repr(friction_sign(friction) * k.c_f))
+        cfs=repr(friction_sign(friction) * k.c_f), names=signals.NAMES)
 
 
 def build(cfg, friction: str, qformats):

@@ -30,8 +30,9 @@
 #include "serlink.h"
 #include "uprise_proto.h"
 
-#define IN_N 8
 #define MAX_REQ 5
+/* eng_run_t.q holds the inputs' formats and tau's (engine_api.h): the contract's size. */
+typedef char eng_q_fits[(sizeof ((eng_run_t *)0)->q / sizeof(int32_t) == IN_N + 1) ? 1 : -1];
 
 static eng_run_t *g_run;        /* the run the serial decoder's upcalls report to */
 static serlink_t g_ser;         /* harness-side decoder state (its tx side is unused) */
@@ -251,8 +252,8 @@ static int send_step(eng_run_t *r, const int32_t *raw, uint16_t seq, uint8_t cmd
         f.can_id = UPRISE_ID_STATE_FD;
         f.len = UPRISE_LEN_STATE_FD;
         f.flags = CANFD_BRS;
-        uprise_pack_state_fd(f.data, 0u, 0u, raw[0], raw[1], raw[2], raw[3], raw[4], raw[5], raw[6], raw[7],
-                             seq, cmd);
+        uprise_pack_state_fd(f.data, 0u, 0u, raw[SIG_X], raw[SIG_XDOT], raw[SIG_THETA], raw[SIG_THETADOT],
+                             raw[SIG_X_D], raw[SIG_XDOT_D], raw[SIG_XDDOT_D], raw[SIG_PHI], seq, cmd);
         g_ctr_fd = (uint8_t)(g_ctr_fd + 1u);
         uprise_e2e_protect_state_fd(f.data, g_ctr_fd);
         g_expect_ctr = g_reply_seq = (int)(g_ctr_fd % UPRISE_E2E_P11_COUNTER_MOD);
@@ -260,10 +261,10 @@ static int send_step(eng_run_t *r, const int32_t *raw, uint16_t seq, uint8_t cmd
         r->tx_frames++;
         return write_all(r, &f, CANFD_MTU);
     }
-    uprise_pack_state_x(d[0], raw[0], raw[1]);
-    uprise_pack_state_th(d[1], raw[2], raw[3]);
-    uprise_pack_ref_x(d[2], raw[4], raw[5]);
-    uprise_pack_ref_a(d[3], raw[6], raw[7]);
+    uprise_pack_state_x(d[0], raw[SIG_X], raw[SIG_XDOT]);
+    uprise_pack_state_th(d[1], raw[SIG_THETA], raw[SIG_THETADOT]);
+    uprise_pack_ref_x(d[2], raw[SIG_X_D], raw[SIG_XDOT_D]);
+    uprise_pack_ref_a(d[3], raw[SIG_XDDOT_D], raw[SIG_PHI]);
     uint8_t parts[UPRISE_E2E_PARTS_LEN];
     for (int i = 0; i < 4; i++) {
         memcpy(&parts[8 * i], d[i], UPRISE_FRAME_LEN);
@@ -443,14 +444,14 @@ int eng_run(eng_run_t *r)
             }
             /* host.sim.ClosedLoop.observe */
             double *in = &r->tr_in[k * IN_N];
-            in[0] = s[0];
-            in[1] = s[1];
-            in[2] = s[2] + r->noise[k];
-            in[3] = s[3];
-            in[4] = r->ref[k * 3];
-            in[5] = r->ref[k * 3 + 1];
-            in[6] = r->ref[k * 3 + 2];
-            in[7] = plant_phi(s[0], r->ends, r->slopes, r->n_seg);
+            in[SIG_X] = s[0];
+            in[SIG_XDOT] = s[1];
+            in[SIG_THETA] = s[2] + r->noise[k];   /* the measured tilt */
+            in[SIG_THETADOT] = s[3];
+            in[SIG_X_D] = r->ref[k * 3];
+            in[SIG_XDOT_D] = r->ref[k * 3 + 1];
+            in[SIG_XDDOT_D] = r->ref[k * 3 + 2];
+            in[SIG_PHI] = plant_phi(s[0], r->ends, r->slopes, r->n_seg);
             for (int i = 0; i < IN_N; i++) {
                 raw[i] = eng_quantise(in[i], r->q[i]);
             }
