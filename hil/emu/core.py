@@ -70,10 +70,7 @@ class Machine:
         self._fault_pending: int | None = None
         self.sleeping = False
         self.ipsr = 0
-        self.isr_cycles = 0
-        self.sleep_cycles = 0
-        self.n_exceptions = 0
-        self._isr_start = 0
+        self.fast = not os.environ.get("UPRISE_EMU_SLOW")
         self._load(elf)
         self.uc = uc = Uc(UC_ARCH_ARM, UC_MODE_THUMB)
         uc.ctl_set_cpu_model(A.UC_CPU_ARM_CORTEX_M4 if self.spec.core == "m4" else A.UC_CPU_ARM_CORTEX_M3)
@@ -92,11 +89,10 @@ class Machine:
         self._masks = RegBatch(uc, (A.UC_ARM_REG_PRIMASK, A.UC_ARM_REG_BASEPRI))
         self._frame_buf = ctypes.create_string_buffer(0x68)
         self._build_peripherals(hse_present)
-        uc.mmio_map(PERIPH_BASE, PERIPH_SIZE, self._mmio_read, PERIPH_BASE, self._mmio_write, PERIPH_BASE)
-        uc.mmio_map(PPB_BASE, PPB_SIZE, self._mmio_read, PPB_BASE, self._mmio_write, PPB_BASE)
+        self._fast_setup()
         self._probes: dict[int, list] = {}
         if not os.environ.get("UPRISE_EMU_NO_INTR"):
-            uc.hook_add(UC_HOOK_INTR, self._on_intr)
+            self._hook.add_intr()
         self._div_hooks()
         self.paint_stack()
         self._core_reset()
@@ -166,6 +162,7 @@ class Machine:
         for port, p in self.gpio.items():
             self._add(p, en_gpio[port])
         self._add(self.usart, en_usart)
+        self._usart_gate = en_usart
         self._add(self.iwdg, None)
         if self.can is not None:
             self._add(self.can, en_can)
@@ -174,6 +171,91 @@ class Machine:
     def _add(self, p, gate) -> None:
         for page in range(p.base, p.base + p.size, 0x400):
             self.blocks[page] = (p, p.base, gate)
+
+    # -- the serial fast path (hil/emu/fast.py) -------------------------------------------
+    def _fast_setup(self) -> None:
+        """USART1 and IWDG pages go to the C register callbacks (the rest of the peripheral
+        space and the SCS to Python); the C hook state gets the constants it needs."""
+        st, s = self._st, self.spec
+        st.fast_on = int(self.fast)
+        st.f_exc = 16 + s.usart1_irq
+        st.vector = self._vector(16 + s.usart1_irq)
+        st.ram_hi = RAM_BASE + s.ram_size
+        st.sstack = self.symbols["_sstack"]
+        st.exc_entry, st.exc_exit = self.model.exc_entry, self.model.exc_exit
+        st.u_base, st.iw_base = s.usart1_base, IWDG_BASE
+        self._hook.fallbacks(self._py_read, self._py_write, self._py_intr)
+        c_pages = sorted((s.usart1_base, IWDG_BASE))
+        lo = PERIPH_BASE
+        for page in c_pages:
+            if page > lo:
+                self.uc.mmio_map(lo, page - lo, self._mmio_read, lo, self._mmio_write, lo)
+            self._hook.mmio_c(page, 0x400, "usart" if page == s.usart1_base else "iwdg")
+            lo = page + 0x400
+        self.uc.mmio_map(lo, PERIPH_BASE + PERIPH_SIZE - lo, self._mmio_read, lo, self._mmio_write, lo)
+        self.uc.mmio_map(PPB_BASE, PPB_SIZE, self._mmio_read, PPB_BASE, self._mmio_write, PPB_BASE)
+        if self.fast:
+            for addr in self._thumb_insns(0xBF30):
+                self._hook.add_wfi(addr)
+
+    def _thumb_insns(self, hw: int):
+        """Addresses of the 16-bit instruction ``hw`` in the image (walked as Thumb-2; the C
+        WFI hook checks the halfword again, so a literal that decodes as one is harmless)."""
+        code = self._flash_image
+        i = 0
+        while i + 1 < len(code):
+            h = code[i] | code[i + 1] << 8
+            if (h >> 11) in (0b11101, 0b11110, 0b11111):
+                i += 4
+                continue
+            if h == hw:
+                yield FLASH_BASE + i
+            i += 2
+
+    def _sync_in(self) -> None:
+        """C -> Python before any Python model code runs: a handler that the C hook entered
+        becomes an active exception of the SCS, the USART line and pending bit are copied."""
+        st, scs = self._st, self.scs
+        e = st.f_exc
+        if st.f_active:
+            st.f_active = 0
+            scs.active.append(e)
+            self.ipsr = e
+        if st.f_pending:
+            scs.pending.add(e)
+        else:
+            scs.pending.discard(e)
+        if st.f_line:
+            scs.lines.add(e - 16)
+        else:
+            scs.lines.discard(e - 16)
+
+    def _sync_out(self) -> None:
+        """Python -> C after Python model code ran: what the C hook may decide alone."""
+        st, scs = self._st, self.scs
+        e = st.f_exc
+        st.f_pending = e in scs.pending
+        st.f_line = (e - 16) in scs.lines
+        st.py_block = bool(scs.active) or any(x != e and scs._ready(x) for x in scs.pending)
+        st.f_enabled = (e - 16) in scs.enabled
+        st.f_prio = scs.group(scs.priority(e))
+        st.grp_mask = ~((1 << (scs.prigroup + 1)) - 1) & 0xFF
+        st.stkalign = bool(scs.ccr & 0x200)
+        u = self.usart
+        st.u_clk = self.rcc.clock_enabled(*self._usart_gate)
+        st.u_cfg = u.config_ok()
+        st.iw_running = self.iwdg.running
+
+    def _py_read(self, addr: int, size: int) -> int:
+        return self._mmio_read(self.uc, addr, size, 0)
+
+    def _py_write(self, addr: int, size: int, value: int) -> None:
+        self._mmio_write(self.uc, addr, size, value, 0)
+
+    def _py_intr(self, intno: int) -> None:
+        self._sync_in()
+        self._on_intr(self.uc, intno, None)
+        self._sync_out()
 
     # -- pins ---------------------------------------------------------------------------
     def _usart_pins(self) -> str | None:
@@ -227,9 +309,12 @@ class Machine:
     def _mmio_read(self, uc, offset, size, base):
         addr = base + offset
         try:
+            self._sync_in()
             p, pbase, gate = self._route(addr)
             self._gate(p, gate, addr)
-            return p.read(addr - pbase, size)
+            v = p.read(addr - pbase, size)
+            self._sync_out()
+            return v
         except BaseException as exc:  # noqa: BLE001 -- re-raised after emu_start (a callback cannot raise)
             self._abort(exc)
             return 0
@@ -237,9 +322,11 @@ class Machine:
     def _mmio_write(self, uc, offset, size, value, base):
         addr = base + offset
         try:
+            self._sync_in()
             p, pbase, gate = self._route(addr)
             self._gate(p, gate, addr)
             p.write(addr - pbase, size, value)
+            self._sync_out()
         except BaseException as exc:  # noqa: BLE001
             self._abort(exc)
 
@@ -272,8 +359,9 @@ class Machine:
         self.stop_at = 0          # re-evaluate at the next block boundary
 
     def timer_changed(self, p) -> None:
-        if p.next_at is not None and p.next_at < self.stop_at:
-            self.stop_at = p.next_at
+        n = p.exec_next_at if p is self.usart and self.fast else p.next_at
+        if n is not None and n < self.stop_at:
+            self.stop_at = n
 
     def request_yield(self) -> None:
         """Make run() return at the next opportunity (the host side has something to do)."""
@@ -284,10 +372,12 @@ class Machine:
         self._reset_pending = cause
         self.stop_at = 0
 
-    def next_event(self) -> int | None:
+    def next_event(self, executing: bool = False) -> int | None:
+        """The earliest peripheral event. ``executing``: the one that must stop the core
+        (with the fast path on, the C hook itself delivers the bytes on USART1 RX)."""
         t = None
         for p in self.timed:
-            n = p.next_at
+            n = p.exec_next_at if executing and p is self.usart and self.fast else p.next_at
             if n is not None and (t is None or n < t):
                 t = n
         return t
@@ -373,8 +463,10 @@ class Machine:
         self._probes[addr].append(fn)
 
     def _on_probe(self, uc, addr, size, _ud):
+        self._sync_in()
         for fn in self._probes.get(addr, ()):
             fn(self)
+        self._sync_out()
 
     def block_start_cycle(self) -> int:
         """Cycle count at the start of the basic block now executing (for probes)."""
@@ -413,6 +505,20 @@ class Machine:
     def blocks_executed(self) -> int:
         return self._st.blocks
 
+    def _counter(name):  # noqa: N805 -- a property factory used in the class body
+        return property(lambda self: getattr(self._st, name), lambda self, v: setattr(self._st, name, v))
+
+    isr_cycles = _counter("isr_cycles")          # cycles in exception handlers (entry to final exit)
+    _isr_start = _counter("isr_start")
+    sleep_cycles = _counter("sleep_cycles")
+    n_exceptions = _counter("n_exceptions")
+    del _counter
+
+    def fast_stats(self) -> dict:
+        st = self._st
+        return {"on": bool(st.fast_on), "entries": st.fast_entries, "returns": st.fast_returns,
+                "wfi_wakes": st.fast_sleeps, "register_accesses": st.fast_mmio}
+
     def run(self, until: int) -> None:
         """Execute until the core clock reaches cycle ``until`` (or a little after: blocks
         are atomic)."""
@@ -428,7 +534,7 @@ class Machine:
             if self._reset_pending or self._yield:
                 continue
             self._dispatch()
-            nxt = self.next_event()
+            nxt = self.next_event(executing=not self.sleeping)
             stop = until if nxt is None or nxt > until else nxt
             if self.sleeping:
                 if self.cyc < stop:
@@ -442,9 +548,11 @@ class Machine:
         self.stop_at = stop
         self._st.stopped = 0
         self.emulating = True
+        self._sync_out()
         try:
             uc._hook_exception = None
             status = _uclib.uc_emu_start(uc._uch, self.pc | 1, 0x1FFFFFFE, 0, 0)
+            self._sync_in()
             if status != 0:
                 raise UcError(status)
             if self._error is not None:
@@ -464,6 +572,7 @@ class Machine:
                 else:
                     raise EmuError(f"emulation stopped at 0x{self.pc:08x} for no modelled reason")
         except UcError as exc:
+            self._sync_in()
             self.pc = self.regs.read(A.UC_ARM_REG_PC)
             self.emulating = False
             if exc.errno in (UC_ERR_EXCEPTION, UC_ERR_FETCH_UNMAPPED) and self.pc >= 0xFFFFFF00:

@@ -16,7 +16,7 @@ import os
 import subprocess
 from pathlib import Path
 
-from unicorn import UC_HOOK_BLOCK
+from unicorn import UC_HOOK_BLOCK, UC_HOOK_CODE, UC_HOOK_INTR
 from unicorn import arm_const as A
 from unicorn.unicorn_py3 import unicorn as _ucmod
 
@@ -24,6 +24,19 @@ from host.errors import UserError
 
 C_SOURCE = r"""
 #include <stdint.h>
+#include <stddef.h>
+#include <string.h>
+
+#define SR_ORE 0x08u
+#define SR_RXNE 0x20u
+#define SR_TC 0x40u
+#define SR_TXE 0x80u
+#define CR1_RE 0x04u
+#define CR1_RXNEIE 0x20u
+#define CR1_TCIE 0x40u
+#define CR1_TXEIE 0x80u
+#define CR1_UE 0x2000u
+
 typedef struct {
     uint64_t cyc, stop_at, prev_end, blocks;
     uint32_t last_block, stopped, irq_wait, penalty;
@@ -34,14 +47,153 @@ typedef struct {
     int (*emu_stop)(void *uc);
     int (*reg_read)(void *uc, int regid, void *value);
     int reg_primask, reg_basepri;
+    /* ---- the serial fast path (see the module docstring) ---- */
+    int (*reg_write)(void *uc, int regid, const void *value);
+    int (*reg_read_batch)(void *uc, int *ids, void **vals, int n);
+    int (*reg_write_batch)(void *uc, int *ids, void *const *vals, int n);
+    int (*mem_read)(void *uc, uint64_t addr, void *buf, size_t n);
+    int (*mem_write)(void *uc, uint64_t addr, const void *buf, size_t n);
+    uint64_t (*py_read)(uint64_t addr, uint32_t size);
+    void (*py_write)(uint64_t addr, uint32_t size, uint64_t value);
+    void (*py_intr)(uint32_t intno);
+    int entry_ids[10];          /* R0-R3 R12 LR PC XPSR SP CONTROL */
+    int out_ids[3];             /* SP LR XPSR */
+    int ret_ids[8];             /* R0-R3 R12 LR SP XPSR */
+    int reg_pc, reg_sp, reg_xpsr, pad0;
+    uint64_t isr_cycles, isr_start, sleep_cycles, n_exceptions;
+    uint64_t fast_entries, fast_returns, fast_sleeps, fast_mmio;
+    uint32_t fast_on, py_block, f_exc, f_enabled, f_prio, grp_mask, stkalign;
+    uint32_t f_line, f_pending, f_active, vector, ram_hi, sstack;
+    uint32_t exc_entry, exc_exit;
+    uint32_t u_base, u_sr, u_dr, u_cr1, u_sr_read, u_clk, u_cfg, pad1;
+    uint64_t rx_bytes, rx_overruns, rx_dropped;
+    uint64_t rxq_head, rxq_tail, rxq_mask;
+    uint64_t *rxq_at;
+    uint8_t *rxq_b;
+    uint32_t iw_base, iw_running, iw_unlocked, pad2;
+    uint64_t iw_reload_at, iw_refreshes;
 } state_t;
+
+static void stop(void *uc, state_t *s)
+{
+    s->stopped = 1;
+    s->emu_stop(uc);
+}
+
+/* Usart._update_irq + SCS.set_line for the USART1 line. */
+static void usart_line(state_t *s)
+{
+    uint32_t c = s->u_cr1, r = s->u_sr;
+    uint32_t level = ((c & CR1_RXNEIE) && (r & (SR_RXNE | SR_ORE))) || ((c & CR1_TXEIE) && (r & SR_TXE))
+                     || ((c & CR1_TCIE) && (r & SR_TC));
+    if (level) {
+        if (!s->f_line) {
+            s->f_line = 1;
+            s->f_pending = 1;
+        }
+    } else {
+        s->f_line = 0;
+    }
+}
+
+/* Usart.on_time, receive half: bytes whose arrival cycle has come. 0: Python must do it. */
+static int rx_deliver(state_t *s)
+{
+    int changed = 0;
+    while (s->rxq_head != s->rxq_tail && s->rxq_at[s->rxq_head & s->rxq_mask] <= s->cyc) {
+        if (!((s->u_cr1 & CR1_UE) && (s->u_cr1 & CR1_RE))) {
+            s->rxq_head++;
+            s->rx_dropped++;
+            continue;
+        }
+        if (!s->u_cfg)
+            return 0;
+        uint8_t b = s->rxq_b[s->rxq_head & s->rxq_mask];
+        s->rxq_head++;
+        s->rx_bytes++;
+        if (s->u_sr & SR_RXNE) {
+            s->u_sr |= SR_ORE;
+            s->rx_overruns++;
+        } else {
+            s->u_dr = b;
+            s->u_sr |= SR_RXNE;
+        }
+        changed = 1;
+    }
+    if (changed)
+        usart_line(s);
+    return 1;
+}
+
+static uint32_t exec_prio(state_t *s, uint32_t primask, uint32_t basepri)
+{
+    uint32_t p = 256;
+    if (basepri & 0xF0u) {
+        uint32_t g = (basepri & 0xF0u) & s->grp_mask;
+        if (g < p)
+            p = g;
+    }
+    if (primask & 1u)
+        p = 0;
+    return p;
+}
+
+/* Exception entry from thread mode (B1.5.6), the same frame as Machine._take. 0: not here. */
+static int fast_take(void *uc, state_t *s, uint64_t ret_pc)
+{
+    uint32_t v[10];
+    void *p[10];
+    for (int i = 0; i < 10; i++)
+        p[i] = &v[i];
+    s->reg_read_batch(uc, s->entry_ids, p, 10);
+    uint32_t sp = v[8], ctrl = v[9];
+    if (ctrl & 6u)
+        return 0;                                   /* PSP or FP context active */
+    uint32_t align = s->stkalign ? (sp >> 2) & 1u : 0u;
+    uint32_t frame = (sp - 0x20u) & ~(align << 2);
+    if (frame < s->sstack || frame + 0x20u > s->ram_hi)
+        return 0;                                   /* Python reports the stack fault */
+    v[6] = (uint32_t)ret_pc;
+    v[7] = (v[7] & ~0x3FFu) | (align << 9);        /* IPSR 0: thread mode */
+    if (s->mem_write(uc, frame, v, 32) != 0)
+        return 0;
+    uint32_t o[3] = {frame, 0xFFFFFFF9u, (v[7] & 0xF8000000u) | 0x01000000u};
+    void *po[3] = {&o[0], &o[1], &o[2]};
+    s->reg_write_batch(uc, s->out_ids, po, 3);
+    s->isr_start = s->cyc;
+    s->cyc += s->exc_entry;
+    s->f_pending = 0;
+    s->f_active = 1;
+    s->n_exceptions++;
+    s->fast_entries++;
+    uint32_t pc = (s->vector & ~1u);
+    s->prev_end = pc;
+    pc |= 1u;
+    s->reg_write(uc, s->reg_pc, &pc);               /* unicorn resumes at the handler */
+    return 1;
+}
+
+static int can_take(void *uc, state_t *s)
+{
+    if (!(s->f_pending && s->fast_on && !s->f_active && !s->py_block && s->f_enabled))
+        return 0;
+    uint32_t pm = 0, bp = 0;
+    s->reg_read(uc, s->reg_primask, &pm);
+    s->reg_read(uc, s->reg_basepri, &bp);
+    return s->f_prio < exec_prio(s, pm, bp);
+}
 
 void uprise_block_hook(void *uc, uint64_t addr, uint32_t size, void *user)
 {
     state_t *s = (state_t *)user;
+    if (s->fast_on && s->rxq_head != s->rxq_tail && s->rxq_at[s->rxq_head & s->rxq_mask] <= s->cyc) {
+        if (!rx_deliver(s)) {
+            stop(uc, s);
+            return;
+        }
+    }
     if (s->cyc >= s->stop_at) {
-        s->stopped = 1;
-        s->emu_stop(uc);
+        stop(uc, s);
         return;
     }
     if (s->irq_wait) {
@@ -49,10 +201,14 @@ void uprise_block_hook(void *uc, uint64_t addr, uint32_t size, void *user)
         s->reg_read(uc, s->reg_primask, &pm);
         s->reg_read(uc, s->reg_basepri, &bp);
         if (pm == 0 && bp == 0) {
-            s->stopped = 1;
-            s->emu_stop(uc);
+            stop(uc, s);
             return;
         }
+    }
+    if (s->f_pending && can_take(uc, s)) {
+        if (!fast_take(uc, s, addr))
+            stop(uc, s);                            /* Machine._take does it (and reports) */
+        return;
     }
     uint32_t c;
     uint64_t slot = (addr - s->base) >> 1;
@@ -73,6 +229,136 @@ void uprise_block_hook(void *uc, uint64_t addr, uint32_t size, void *user)
     s->prev_end = addr + size;
     s->blocks++;
 }
+
+/* A branch to EXC_RETURN (QEMU raises an exception for it): the fast handler's return to
+ * thread mode (B1.5.8) when nothing is left to tail-chain; anything else goes to Python. */
+void uprise_intr_hook(void *uc, uint32_t intno, void *user)
+{
+    state_t *s = (state_t *)user;
+    if (s->fast_on && s->f_active && !s->py_block && !s->f_pending && !s->f_line) {
+        uint32_t pc = 0, sp = 0;
+        s->reg_read(uc, s->reg_pc, &pc);
+        s->reg_read(uc, s->reg_sp, &sp);
+        uint32_t f[8];
+        if ((pc | 1u) == 0xFFFFFFF9u && s->mem_read(uc, sp, f, 32) == 0 && (f[7] & 0x1FFu) == 0) {
+            uint32_t v[8] = {f[0], f[1], f[2], f[3], f[4], f[5],
+                             sp + 0x20u + ((f[7] & 0x200u) ? 4u : 0u), f[7] & ~0x3FFu};
+            void *p[8];
+            for (int i = 0; i < 8; i++)
+                p[i] = &v[i];
+            s->reg_write_batch(uc, s->ret_ids, p, 8);
+            s->f_active = 0;
+            s->cyc += s->exc_exit;
+            s->isr_cycles += s->cyc - s->isr_start;
+            s->fast_returns++;
+            uint32_t ret = f[6] & ~1u;
+            s->prev_end = ret;
+            ret |= 1u;
+            s->reg_write(uc, s->reg_pc, &ret);
+            return;
+        }
+    }
+    s->py_intr(intno);
+}
+
+/* WFI (B1.5.19): sleep until an exception would wake the core. Done here when the only
+ * thing that can happen before Python's next event (stop_at) is a byte on USART1 RX;
+ * otherwise WFI executes and Machine.run sleeps. */
+void uprise_wfi_hook(void *uc, uint64_t addr, uint32_t size, void *user)
+{
+    state_t *s = (state_t *)user;
+    (void)size;
+    if (!s->fast_on || s->f_active || s->py_block || s->irq_wait || s->cyc >= s->stop_at)
+        return;
+    uint16_t hw = 0;
+    uint32_t xpsr = 0;
+    s->reg_read(uc, s->reg_xpsr, &xpsr);
+    if (s->mem_read(uc, addr, &hw, 2) != 0 || hw != 0xBF30u || (xpsr & 0x0600FC00u))
+        return;                                     /* not a WFI, or inside an IT block */
+    for (int guard = 0; guard < 65536; guard++) {
+        if (s->f_pending && s->f_enabled) {
+            uint32_t bp = 0;
+            s->reg_read(uc, s->reg_basepri, &bp);
+            if (s->f_prio < exec_prio(s, 0, bp)) {
+                uint32_t pc = (uint32_t)(addr + 2u) | 1u;
+                s->fast_sleeps++;
+                s->reg_write(uc, s->reg_pc, &pc);
+                return;
+            }
+        }
+        if (s->rxq_head == s->rxq_tail || !s->u_cfg)
+            return;
+        uint64_t t = s->rxq_at[s->rxq_head & s->rxq_mask];
+        if (t >= s->stop_at)
+            return;
+        if (t > s->cyc) {
+            s->sleep_cycles += t - s->cyc;
+            s->cyc = t;
+        }
+        if (!rx_deliver(s))
+            return;
+    }
+}
+
+/* USART1 registers: SR, DR reads and CR1 reads; everything else in hil/emu/usart.py. */
+uint64_t uprise_usart_read(void *uc, uint64_t off, unsigned size, void *user)
+{
+    state_t *s = (state_t *)user;
+    (void)uc;
+    if (s->fast_on && s->u_clk && size == 4) {
+        if (off == 0x00) {
+            s->fast_mmio++;
+            s->u_sr_read = 1;
+            return s->u_sr;
+        }
+        if (off == 0x04) {
+            uint32_t v = s->u_dr;
+            s->fast_mmio++;
+            s->u_sr &= ~SR_RXNE;
+            if (s->u_sr_read)
+                s->u_sr &= ~SR_ORE;
+            s->u_sr_read = 0;
+            usart_line(s);
+            return v;
+        }
+        if (off == 0x0C) {
+            s->fast_mmio++;
+            return s->u_cr1;
+        }
+    }
+    return s->py_read(s->u_base + off, size);
+}
+
+void uprise_usart_write(void *uc, uint64_t off, unsigned size, uint64_t value, void *user)
+{
+    state_t *s = (state_t *)user;
+    (void)uc;
+    s->py_write(s->u_base + off, size, value);
+}
+
+/* IWDG: the refresh key (KR = 0xAAAA) of a running watchdog; everything else in iwdg.py. */
+uint64_t uprise_iwdg_read(void *uc, uint64_t off, unsigned size, void *user)
+{
+    state_t *s = (state_t *)user;
+    (void)uc;
+    return s->py_read(s->iw_base + off, size);
+}
+
+void uprise_iwdg_write(void *uc, uint64_t off, unsigned size, uint64_t value, void *user)
+{
+    state_t *s = (state_t *)user;
+    (void)uc;
+    if (s->fast_on && off == 0 && size == 4 && (value & 0xFFFFu) == 0xAAAAu && s->iw_running) {
+        s->fast_mmio++;
+        s->iw_reload_at = s->cyc;
+        s->iw_refreshes++;
+        s->iw_unlocked = 0;
+        return;                                     /* the expiry only moves later */
+    }
+    s->py_write(s->iw_base + off, size, value);
+}
+
+size_t uprise_state_size(void) { return sizeof(state_t); }
 """
 
 MISS_T = ctypes.CFUNCTYPE(ctypes.c_uint32, ctypes.c_uint64, ctypes.c_uint32)
@@ -99,13 +385,36 @@ def _gil_holding_lib():
 PYLIB = _gil_holding_lib()
 
 
+READ_T = ctypes.CFUNCTYPE(ctypes.c_uint64, ctypes.c_uint64, ctypes.c_uint32)
+WRITE_T = ctypes.CFUNCTYPE(None, ctypes.c_uint64, ctypes.c_uint32, ctypes.c_uint64)
+INTR_T = ctypes.CFUNCTYPE(None, ctypes.c_uint32)
+RXQ_SIZE = 1 << 16              # bytes scheduled ahead on USART1 RX (0.7 s of line at 921600 baud)
+
+
+def _f(names: str, t) -> list:
+    return [(n, t) for n in names.split()]
+
+
 class State(ctypes.Structure):
-    _fields_ = [("cyc", ctypes.c_uint64), ("stop_at", ctypes.c_uint64), ("prev_end", ctypes.c_uint64),
-                ("blocks", ctypes.c_uint64), ("last_block", ctypes.c_uint32), ("stopped", ctypes.c_uint32),
-                ("irq_wait", ctypes.c_uint32), ("penalty", ctypes.c_uint32), ("base", ctypes.c_uint32),
-                ("n_slots", ctypes.c_uint32), ("cost", ctypes.POINTER(ctypes.c_uint16)),
-                ("size", ctypes.POINTER(ctypes.c_uint16)), ("miss", MISS_T), ("emu_stop", ctypes.c_void_p),
-                ("reg_read", ctypes.c_void_p), ("reg_primask", ctypes.c_int), ("reg_basepri", ctypes.c_int)]
+    """Mirror of ``state_t`` in C_SOURCE (same order)."""
+    _fields_ = [*_f("cyc stop_at prev_end blocks", ctypes.c_uint64),
+                *_f("last_block stopped irq_wait penalty base n_slots", ctypes.c_uint32),
+                ("cost", ctypes.POINTER(ctypes.c_uint16)), ("size", ctypes.POINTER(ctypes.c_uint16)),
+                ("miss", MISS_T), ("emu_stop", ctypes.c_void_p), ("reg_read", ctypes.c_void_p),
+                *_f("reg_primask reg_basepri", ctypes.c_int),
+                *_f("reg_write reg_read_batch reg_write_batch mem_read mem_write", ctypes.c_void_p),
+                ("py_read", READ_T), ("py_write", WRITE_T), ("py_intr", INTR_T),
+                ("entry_ids", ctypes.c_int * 10), ("out_ids", ctypes.c_int * 3), ("ret_ids", ctypes.c_int * 8),
+                *_f("reg_pc reg_sp reg_xpsr pad0", ctypes.c_int),
+                *_f("isr_cycles isr_start sleep_cycles n_exceptions fast_entries fast_returns fast_sleeps fast_mmio",
+                    ctypes.c_uint64),
+                *_f("fast_on py_block f_exc f_enabled f_prio grp_mask stkalign f_line f_pending f_active vector "
+                    "ram_hi sstack exc_entry exc_exit u_base u_sr u_dr u_cr1 u_sr_read u_clk u_cfg pad1",
+                    ctypes.c_uint32),
+                *_f("rx_bytes rx_overruns rx_dropped rxq_head rxq_tail rxq_mask", ctypes.c_uint64),
+                ("rxq_at", ctypes.POINTER(ctypes.c_uint64)), ("rxq_b", ctypes.POINTER(ctypes.c_uint8)),
+                *_f("iw_base iw_running iw_unlocked pad2", ctypes.c_uint32),
+                *_f("iw_reload_at iw_refreshes", ctypes.c_uint64)]
 
 
 def _library() -> ctypes.CDLL:
@@ -139,6 +448,9 @@ class BlockHook:
         global _LIB
         if _LIB is None:
             _LIB = _library()
+            _LIB.uprise_state_size.restype = ctypes.c_size_t
+            if _LIB.uprise_state_size() != ctypes.sizeof(State):
+                raise UserError("--dut emu: the C hook's state_t and fast.State disagree (a stale build?)")
         self.uc = uc
         n = span // 2
         self.cost = (ctypes.c_uint16 * n)()
@@ -152,7 +464,20 @@ class BlockHook:
         st.emu_stop = ctypes.cast(_ucmod.uclib.uc_emu_stop, ctypes.c_void_p).value
         st.reg_read = ctypes.cast(_ucmod.uclib.uc_reg_read, ctypes.c_void_p).value
         st.reg_primask, st.reg_basepri = A.UC_ARM_REG_PRIMASK, A.UC_ARM_REG_BASEPRI
+        for name in ("reg_write", "reg_read_batch", "reg_write_batch", "mem_read", "mem_write"):
+            setattr(st, name, ctypes.cast(getattr(_ucmod.uclib, f"uc_{name}"), ctypes.c_void_p).value)
+        st.entry_ids[:] = [getattr(A, f"UC_ARM_REG_{r}") for r in "R0 R1 R2 R3 R12 LR PC XPSR SP CONTROL".split()]
+        st.out_ids[:] = [A.UC_ARM_REG_SP, A.UC_ARM_REG_LR, A.UC_ARM_REG_XPSR]
+        st.ret_ids[:] = [getattr(A, f"UC_ARM_REG_{r}") for r in "R0 R1 R2 R3 R12 LR SP XPSR".split()]
+        st.reg_pc, st.reg_sp, st.reg_xpsr = A.UC_ARM_REG_PC, A.UC_ARM_REG_SP, A.UC_ARM_REG_XPSR
+        self.rxq_at = (ctypes.c_uint64 * RXQ_SIZE)()
+        self.rxq_b = (ctypes.c_uint8 * RXQ_SIZE)()
+        st.rxq_at = ctypes.cast(self.rxq_at, ctypes.POINTER(ctypes.c_uint64))
+        st.rxq_b = ctypes.cast(self.rxq_b, ctypes.POINTER(ctypes.c_uint8))
+        st.rxq_mask = RXQ_SIZE - 1
         self.state = st
+        self._ref = ctypes.cast(ctypes.pointer(st), ctypes.c_void_p)
+        self._keep: list = []
         fn = ctypes.cast(_LIB.uprise_block_hook, ctypes.c_void_p)
         h = _ucmod.uc_hook_h()
         status = _ucmod.uclib.uc_hook_add(uc._uch, ctypes.byref(h), UC_HOOK_BLOCK, fn,
@@ -160,6 +485,36 @@ class BlockHook:
         if status != 0:
             raise UserError(f"unicorn uc_hook_add failed ({status})")
         self.handle = h
+
+    def fallbacks(self, py_read, py_write, py_intr) -> None:
+        """Python functions that the C callbacks hand every case they do not handle to."""
+        st = self.state
+        st.py_read, st.py_write, st.py_intr = READ_T(py_read), WRITE_T(py_write), INTR_T(py_intr)
+        self._keep += [st.py_read, st.py_write, st.py_intr]
+
+    def add_intr(self) -> None:
+        self._add(UC_HOOK_INTR, "uprise_intr_hook", 1, 0)
+
+    def add_wfi(self, addr: int) -> None:
+        self._add(UC_HOOK_CODE, "uprise_wfi_hook", addr, addr)
+
+    def _add(self, kind: int, fn: str, begin: int, end: int) -> None:
+        h = _ucmod.uc_hook_h()
+        status = _ucmod.uclib.uc_hook_add(self.uc._uch, ctypes.byref(h), kind,
+                                          ctypes.cast(getattr(_LIB, fn), ctypes.c_void_p), self._ref, begin, end)
+        if status != 0:
+            raise UserError(f"unicorn uc_hook_add failed ({status})")
+        self._keep.append(h)
+
+    def mmio_c(self, base: int, size: int, prefix: str) -> None:
+        """Map ``base`` to the C register callbacks ``uprise_<prefix>_read/_write``."""
+        status = _ucmod.uclib.uc_mmio_map(self.uc._uch, base, size,
+                                          ctypes.cast(getattr(_LIB, f"uprise_{prefix}_read"), ctypes.c_void_p),
+                                          self._ref,
+                                          ctypes.cast(getattr(_LIB, f"uprise_{prefix}_write"), ctypes.c_void_p),
+                                          self._ref)
+        if status != 0:
+            raise UserError(f"unicorn uc_mmio_map at 0x{base:08x} failed ({status})")
 
 
 class Regs:

@@ -13,8 +13,23 @@ from .periph import Peripheral
 
 
 class Iwdg(Peripheral):
+    """KR/running/reload state lives in the C hook's state: with the fast path on, the hook
+    itself serves the refresh key of a running watchdog (hil/emu/fast.py)."""
     name = "IWDG"
     regs = {0x00: "KR", 0x04: "PR", 0x08: "RLR", 0x0C: "SR"}
+
+    def __init__(self, machine, base: int):
+        self._st = machine._st
+        super().__init__(machine, base)
+
+    def _c(name, kind=int):  # noqa: N805 -- a property factory used in the class body
+        return property(lambda self: kind(getattr(self._st, name)), lambda self, v: setattr(self._st, name, int(v)))
+
+    unlocked = _c("iw_unlocked", bool)
+    running = _c("iw_running", bool)
+    reload_at = _c("iw_reload_at")
+    refreshes = _c("iw_refreshes")
+    del _c
 
     def reset(self) -> None:
         self.pr = 0
@@ -23,14 +38,20 @@ class Iwdg(Peripheral):
         self.running = False
         self.reload_at = 0
         self.busy_until = {0: 0, 1: 0}      # PVU, RVU
-        self.next_at = None
         self.refreshes = 0
+
+    @property
+    def next_at(self) -> int | None:
+        return self.reload_at + (self.rlr + 1) * self.count_cycles() if self.running else None
+
+    @next_at.setter
+    def next_at(self, _v) -> None:
+        pass                                # derived from the last reload
 
     def count_cycles(self) -> int:
         return self.m.cycles((4 << self.pr) / self.m.spec.lsi_hz)
 
     def _arm(self) -> None:
-        self.next_at = self.reload_at + (self.rlr + 1) * self.count_cycles() if self.running else None
         self.m.timer_changed(self)
 
     def on_time(self, now: int) -> None:

@@ -13,10 +13,13 @@ Registers and reset values (RM0090 s.30.6.1-30.6.7, RM0008 s.27.6.1-27.6.7): SR 
 A frame is 1 start + 8 data + 1 stop bits; its duration comes from BRR and the real PCLK of
 the modelled clock tree, and the baud rate must match the link's (the host side is a UART
 too): a mismatch of more than 2 % is an error, as on a wire.
+
+SR, DR (received byte), CR1, the SR-read half of the clear sequences, the receive queue and
+its counters live in the C hook's state (hil/emu/fast.py): with the fast path on, the hook
+itself serves SR/DR/CR1 reads and delivers queued bytes at their arrival cycle with exactly
+the rules above; this class is the reference and does everything else.
 """
 from __future__ import annotations
-
-from collections import deque
 
 from .periph import EmuError, Peripheral
 
@@ -37,9 +40,67 @@ class Usart(Peripheral):
         self.pclk = pclk                 # callable -> Hz of this USART's APB clock
         self.pins_ok = pins_ok           # callable -> None or a reason the TX/RX pins are not muxed
         self.on_tx = None                # callable(byte, cycle) when a frame leaves the TX pin
-        self.rx_queue: deque[tuple[int, int]] = deque()   # (arrival cycle, byte) scheduled by the host side
-        self.stats = {"rx_bytes": 0, "rx_overruns": 0, "rx_dropped_disabled": 0, "tx_bytes": 0}
+        self._st = machine._st
+        self._rq = machine._hook             # rxq_at / rxq_b: the receive queue, a ring in C
+        self.tx_bytes = 0
         super().__init__(machine, base)
+
+    def _c(name):  # noqa: N805 -- a property factory used in the class body
+        return property(lambda self: getattr(self._st, name), lambda self, v: setattr(self._st, name, v))
+
+    sr = _c("u_sr")
+    dr_rx = _c("u_dr")
+    cr1 = _c("u_cr1")
+    sr_read = _c("u_sr_read")
+    del _c
+
+    @property
+    def stats(self) -> dict:
+        st = self._st
+        return {"rx_bytes": st.rx_bytes, "rx_overruns": st.rx_overruns, "rx_dropped_disabled": st.rx_dropped,
+                "tx_bytes": self.tx_bytes}
+
+    # -- the receive queue (cycle, byte), in arrival order ------------------------------
+    def rx_pending(self) -> int:
+        return self._st.rxq_tail - self._st.rxq_head
+
+    def _rx_head(self) -> int | None:
+        st = self._st
+        return self._rq.rxq_at[st.rxq_head & st.rxq_mask] if st.rxq_head != st.rxq_tail else None
+
+    def _rx_push(self, t: int, b: int) -> None:
+        st = self._st
+        if st.rxq_tail - st.rxq_head > st.rxq_mask:
+            raise EmuError(f"{self.name}: more than {st.rxq_mask + 1} bytes scheduled ahead on RX")
+        i = st.rxq_tail & st.rxq_mask
+        self._rq.rxq_at[i] = t
+        self._rq.rxq_b[i] = b
+        st.rxq_tail += 1
+
+    def _rx_pop(self) -> int:
+        st = self._st
+        b = self._rq.rxq_b[st.rxq_head & st.rxq_mask]
+        st.rxq_head += 1
+        return b
+
+    @property
+    def next_at(self) -> int | None:
+        t = [x for x in (self.shift_until, self._rx_head()) if x is not None]
+        return min(t) if t else None
+
+    @next_at.setter
+    def next_at(self, _v) -> None:
+        pass                             # derived from the TX shift register and the RX queue
+
+    @property
+    def exec_next_at(self) -> int | None:
+        """The event that must stop the core when the C hook delivers RX bytes itself."""
+        return self.shift_until
+
+    def config_ok(self) -> bool:
+        """What _check_config accepts (and the pins were checked once): the C hook may deliver."""
+        return self.checked_pins and not (self.cr1 & (CR1_M | CR1_PCE | CR1_OVER8) or self.cr2 & 0x3000
+                                          or self.cr3 & 0x3FF)
 
     def reset(self) -> None:
         self.sr = SR_TXE | SR_TC
@@ -51,7 +112,6 @@ class Usart(Peripheral):
         self.cr1 = self.cr2 = self.cr3 = self.gtpr = 0
         self.sr_read = False              # first half of the SR-then-DR/DR-write clear sequences
         self.checked_pins = False
-        self.next_at = None
 
     # -- timing -------------------------------------------------------------------------
     def frame_cycles(self) -> int:
@@ -75,8 +135,6 @@ class Usart(Peripheral):
             self.checked_pins = True
 
     def _schedule(self) -> None:
-        t = [x for x in (self.shift_until, self.rx_queue[0][0] if self.rx_queue else None) if x is not None]
-        self.next_at = min(t) if t else None
         self.m.timer_changed(self)
 
     def _update_irq(self) -> None:
@@ -92,26 +150,28 @@ class Usart(Peripheral):
         t = at
         for b in data:
             t += step
-            self.rx_queue.append((t, b))
+            self._rx_push(t, b)
         self._schedule()
         return t
 
     def on_time(self, now: int) -> None:
-        while self.rx_queue and self.rx_queue[0][0] <= now:
-            _, b = self.rx_queue.popleft()
+        st = self._st
+        while (h := self._rx_head()) is not None and h <= now:
             if not (self.cr1 & CR1_UE and self.cr1 & CR1_RE):
-                self.stats["rx_dropped_disabled"] += 1
+                self._rx_pop()
+                st.rx_dropped += 1
                 continue
             self._check_config()
-            self.stats["rx_bytes"] += 1
+            b = self._rx_pop()
+            st.rx_bytes += 1
             if self.sr & SR_RXNE:
                 self.sr |= SR_ORE
-                self.stats["rx_overruns"] += 1
+                st.rx_overruns += 1
             else:
                 self.dr_rx = b
                 self.sr |= SR_RXNE
         if self.shift_until is not None and now >= self.shift_until:
-            self.stats["tx_bytes"] += 1
+            self.tx_bytes += 1
             if self.on_tx is not None:
                 self.on_tx(self.shift_byte, self.shift_until)
             if self.tdr is not None:
