@@ -244,7 +244,7 @@ class Machine:
         u = self.usart
         st.u_clk = self.rcc.clock_enabled(*self._usart_gate)
         st.u_cfg = u.config_ok()
-        st.iw_running = self.iwdg.running
+        st.u_frame = u.tx_frame_cycles()
 
     def _py_read(self, addr: int, size: int) -> int:
         return self._mmio_read(self.uc, addr, size, 0)
@@ -553,6 +553,7 @@ class Machine:
             uc._hook_exception = None
             status = _uclib.uc_emu_start(uc._uch, self.pc | 1, 0x1FFFFFFE, 0, 0)
             self._sync_in()
+            self.usart.drain_tx()
             if status != 0:
                 raise UcError(status)
             if self._error is not None:

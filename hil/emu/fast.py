@@ -72,6 +72,10 @@ typedef struct {
     uint8_t *rxq_b;
     uint32_t iw_base, iw_running, iw_unlocked, pad2;
     uint64_t iw_reload_at, iw_refreshes;
+    uint32_t u_tdr_full, u_tdr, u_shifting, u_shift_byte, u_frame, u_tx_stop_any, u_tx_stop_byte, pad3;
+    uint64_t u_shift_until, tx_bytes, txo_head, txo_tail, txo_mask;
+    uint64_t *txo_at;
+    uint8_t *txo_b;
 } state_t;
 
 static void stop(void *uc, state_t *s)
@@ -123,6 +127,40 @@ static int rx_deliver(state_t *s)
     if (changed)
         usart_line(s);
     return 1;
+}
+
+#define CR1_TE 0x08u
+#define CR1_BAD 0x9400u                              /* M, PCE, OVER8: not modelled */
+
+static void tx_start(state_t *s, uint64_t t, uint32_t b)
+{
+    s->u_shift_byte = b;
+    s->u_shift_until = t + s->u_frame;
+    s->u_shifting = 1;
+}
+
+/* Usart.on_time, transmit half: the frame in the shift register has left the pin. The byte
+ * goes to the TX ring (Python hands it on, in order); 1: Python must see it now. */
+static int tx_complete(state_t *s)
+{
+    if (s->txo_tail - s->txo_head > s->txo_mask)
+        return 1;                                   /* ring full: Python drains it first */
+    uint64_t i = s->txo_tail & s->txo_mask;
+    s->txo_at[i] = s->u_shift_until;
+    s->txo_b[i] = (uint8_t)s->u_shift_byte;
+    s->txo_tail++;
+    s->tx_bytes++;
+    int must = s->u_tx_stop_any || s->u_shift_byte == s->u_tx_stop_byte;
+    if (s->u_tdr_full) {
+        tx_start(s, s->u_shift_until, s->u_tdr);
+        s->u_tdr_full = 0;
+        s->u_sr |= SR_TXE;
+    } else {
+        s->u_shifting = 0;
+        s->u_sr |= SR_TC;
+    }
+    usart_line(s);
+    return must;
 }
 
 static uint32_t exec_prio(state_t *s, uint32_t primask, uint32_t basepri)
@@ -188,6 +226,12 @@ void uprise_block_hook(void *uc, uint64_t addr, uint32_t size, void *user)
     state_t *s = (state_t *)user;
     if (s->fast_on && s->rxq_head != s->rxq_tail && s->rxq_at[s->rxq_head & s->rxq_mask] <= s->cyc) {
         if (!rx_deliver(s)) {
+            stop(uc, s);
+            return;
+        }
+    }
+    if (s->fast_on && s->u_shifting && s->u_shift_until <= s->cyc) {
+        if (tx_complete(s)) {
             stop(uc, s);
             return;
         }
@@ -286,15 +330,23 @@ void uprise_wfi_hook(void *uc, uint64_t addr, uint32_t size, void *user)
                 return;
             }
         }
-        if (s->rxq_head == s->rxq_tail || !s->u_cfg)
-            return;
-        uint64_t t = s->rxq_at[s->rxq_head & s->rxq_mask];
-        if (t >= s->stop_at)
+        /* the next event: a byte arriving, or the frame in the TX shift register done */
+        uint64_t t = s->rxq_head != s->rxq_tail ? s->rxq_at[s->rxq_head & s->rxq_mask] : UINT64_MAX;
+        if (t != UINT64_MAX && !s->u_cfg && !(s->u_shifting && s->u_shift_until < t))
+            return;                                 /* a byte that Python must deliver comes first */
+        if (s->u_shifting && s->u_shift_until < t) {
+            if (s->u_tx_stop_any || s->u_shift_byte == s->u_tx_stop_byte)
+                return;                             /* Python hands that byte over: it sleeps */
+            t = s->u_shift_until;
+        }
+        if (t == UINT64_MAX || t >= s->stop_at)
             return;
         if (t > s->cyc) {
             s->sleep_cycles += t - s->cyc;
             s->cyc = t;
         }
+        if (s->u_shifting && s->u_shift_until <= s->cyc && tx_complete(s))
+            return;                                 /* not reached: checked above */
         if (!rx_deliver(s))
             return;
     }
@@ -329,10 +381,36 @@ uint64_t uprise_usart_read(void *uc, uint64_t off, unsigned size, void *user)
     return s->py_read(s->u_base + off, size);
 }
 
+/* DR (transmit, while the holding register is free) and CR1 writes. */
 void uprise_usart_write(void *uc, uint64_t off, unsigned size, uint64_t value, void *user)
 {
     state_t *s = (state_t *)user;
     (void)uc;
+    if (s->fast_on && s->u_clk && size == 4) {
+        if (off == 0x04 && s->u_cfg && !(s->u_cr1 & CR1_BAD) && (s->u_cr1 & CR1_UE) && (s->u_cr1 & CR1_TE)
+            && s->u_frame && !(s->u_shifting && s->u_tdr_full)) {
+            s->fast_mmio++;
+            if (s->u_sr_read)
+                s->u_sr &= ~SR_TC;
+            s->u_sr_read = 0;
+            if (!s->u_shifting) {
+                tx_start(s, s->cyc, (uint32_t)value & 0xFFu);
+                s->u_sr = (s->u_sr | SR_TXE) & ~SR_TC;
+            } else {
+                s->u_tdr = (uint32_t)value & 0xFFu;
+                s->u_tdr_full = 1;
+                s->u_sr &= ~(SR_TXE | SR_TC);
+            }
+            usart_line(s);
+            return;
+        }
+        if (off == 0x0C) {
+            s->fast_mmio++;
+            s->u_cr1 = (uint32_t)value & 0xFFFFu;
+            usart_line(s);
+            return;
+        }
+    }
     s->py_write(s->u_base + off, size, value);
 }
 
@@ -388,6 +466,7 @@ PYLIB = _gil_holding_lib()
 READ_T = ctypes.CFUNCTYPE(ctypes.c_uint64, ctypes.c_uint64, ctypes.c_uint32)
 WRITE_T = ctypes.CFUNCTYPE(None, ctypes.c_uint64, ctypes.c_uint32, ctypes.c_uint64)
 INTR_T = ctypes.CFUNCTYPE(None, ctypes.c_uint32)
+TXO_SIZE = 1 << 12              # bytes sent on USART1 TX and not yet handed to Python
 RXQ_SIZE = 1 << 16              # bytes scheduled ahead on USART1 RX (0.7 s of line at 921600 baud)
 
 
@@ -414,7 +493,11 @@ class State(ctypes.Structure):
                 *_f("rx_bytes rx_overruns rx_dropped rxq_head rxq_tail rxq_mask", ctypes.c_uint64),
                 ("rxq_at", ctypes.POINTER(ctypes.c_uint64)), ("rxq_b", ctypes.POINTER(ctypes.c_uint8)),
                 *_f("iw_base iw_running iw_unlocked pad2", ctypes.c_uint32),
-                *_f("iw_reload_at iw_refreshes", ctypes.c_uint64)]
+                *_f("iw_reload_at iw_refreshes", ctypes.c_uint64),
+                *_f("u_tdr_full u_tdr u_shifting u_shift_byte u_frame u_tx_stop_any u_tx_stop_byte pad3",
+                    ctypes.c_uint32),
+                *_f("u_shift_until tx_bytes txo_head txo_tail txo_mask", ctypes.c_uint64),
+                ("txo_at", ctypes.POINTER(ctypes.c_uint64)), ("txo_b", ctypes.POINTER(ctypes.c_uint8))]
 
 
 def _library() -> ctypes.CDLL:
@@ -475,6 +558,12 @@ class BlockHook:
         st.rxq_at = ctypes.cast(self.rxq_at, ctypes.POINTER(ctypes.c_uint64))
         st.rxq_b = ctypes.cast(self.rxq_b, ctypes.POINTER(ctypes.c_uint8))
         st.rxq_mask = RXQ_SIZE - 1
+        self.txo_at = (ctypes.c_uint64 * TXO_SIZE)()
+        self.txo_b = (ctypes.c_uint8 * TXO_SIZE)()
+        st.txo_at = ctypes.cast(self.txo_at, ctypes.POINTER(ctypes.c_uint64))
+        st.txo_b = ctypes.cast(self.txo_b, ctypes.POINTER(ctypes.c_uint8))
+        st.txo_mask = TXO_SIZE - 1
+        st.u_tx_stop_any = 1
         self.state = st
         self._ref = ctypes.cast(ctypes.pointer(st), ctypes.c_void_p)
         self._keep: list = []

@@ -197,6 +197,7 @@ class EmuSession:
         self._tx_pkt = bytearray()
         self._out = bytearray()
         self.m.usart.on_tx = self._uart_tx
+        self.m.usart.hand_over_on(0)         # a packet ends with 0x00: the reply check needs it at once
         return os.ttyname(slave)
 
     def _uart_tx(self, byte: int, cycle: int) -> None:

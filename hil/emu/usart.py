@@ -42,7 +42,6 @@ class Usart(Peripheral):
         self.on_tx = None                # callable(byte, cycle) when a frame leaves the TX pin
         self._st = machine._st
         self._rq = machine._hook             # rxq_at / rxq_b: the receive queue, a ring in C
-        self.tx_bytes = 0
         super().__init__(machine, base)
 
     def _c(name):  # noqa: N805 -- a property factory used in the class body
@@ -52,7 +51,50 @@ class Usart(Peripheral):
     dr_rx = _c("u_dr")
     cr1 = _c("u_cr1")
     sr_read = _c("u_sr_read")
+    shift_byte = _c("u_shift_byte")
+    tx_bytes = _c("tx_bytes")
     del _c
+
+    # the transmit data register (None: empty) and the shift register's end (None: idle)
+    @property
+    def tdr(self) -> int | None:
+        return self._st.u_tdr if self._st.u_tdr_full else None
+
+    @tdr.setter
+    def tdr(self, v: int | None) -> None:
+        self._st.u_tdr_full = v is not None
+        self._st.u_tdr = v or 0
+
+    @property
+    def shift_until(self) -> int | None:
+        return self._st.u_shift_until if self._st.u_shifting else None
+
+    @shift_until.setter
+    def shift_until(self, v: int | None) -> None:
+        self._st.u_shifting = v is not None
+        self._st.u_shift_until = v or 0
+
+    def hand_over_on(self, byte: int | None) -> None:
+        """With the fast path, sent bytes reach ``on_tx`` in order but batched: the emulation
+        stops to hand them over only after ``byte`` (None: after every byte)."""
+        self._st.u_tx_stop_any = byte is None
+        self._st.u_tx_stop_byte = 0x100 if byte is None else byte
+
+    def drain_tx(self) -> None:
+        """Hand the bytes that the C hook sent to ``on_tx``, oldest first."""
+        st = self._st
+        while st.txo_head != st.txo_tail:
+            i = st.txo_head & st.txo_mask
+            st.txo_head += 1
+            if self.on_tx is not None:
+                self.on_tx(self._rq.txo_b[i], self._rq.txo_at[i])
+
+    def tx_frame_cycles(self) -> int:
+        """frame_cycles() for the C hook, 0 where it raises (Python then reports it)."""
+        try:
+            return self.frame_cycles() if self.brr else 0
+        except EmuError:
+            return 0
 
     @property
     def stats(self) -> dict:
@@ -94,8 +136,8 @@ class Usart(Peripheral):
 
     @property
     def exec_next_at(self) -> int | None:
-        """The event that must stop the core when the C hook delivers RX bytes itself."""
-        return self.shift_until
+        """The event that must stop the core when the C hook runs RX and TX itself: none."""
+        return None
 
     def config_ok(self) -> bool:
         """What _check_config accepts (and the pins were checked once): the C hook may deliver."""
@@ -171,6 +213,7 @@ class Usart(Peripheral):
                 self.dr_rx = b
                 self.sr |= SR_RXNE
         if self.shift_until is not None and now >= self.shift_until:
+            self.drain_tx()
             self.tx_bytes += 1
             if self.on_tx is not None:
                 self.on_tx(self.shift_byte, self.shift_until)
