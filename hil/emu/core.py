@@ -71,6 +71,7 @@ class Machine:
         self.sleeping = False
         self.ipsr = 0
         self.fast = not os.environ.get("UPRISE_EMU_SLOW")
+        self._cfg_dirty = True
         self._load(elf)
         self.uc = uc = Uc(UC_ARCH_ARM, UC_MODE_THUMB)
         uc.ctl_set_cpu_model(A.UC_CPU_ARM_CORTEX_M4 if self.spec.core == "m4" else A.UC_CPU_ARM_CORTEX_M3)
@@ -231,12 +232,21 @@ class Machine:
             scs.lines.discard(e - 16)
 
     def _sync_out(self) -> None:
-        """Python -> C after Python model code ran: what the C hook may decide alone."""
+        """Python -> C after Python model code ran: the exception state the C hook decides on."""
         st, scs = self._st, self.scs
         e = st.f_exc
         st.f_pending = e in scs.pending
         st.f_line = (e - 16) in scs.lines
         st.py_block = bool(scs.active) or any(x != e and scs._ready(x) for x in scs.pending)
+        if self._cfg_dirty:
+            self._sync_cfg()
+
+    def _sync_cfg(self) -> None:
+        """Python -> C: configuration (priorities, enables, clocks, USART set-up). Done before
+        every emulation pass and after Python register writes other than bxCAN's."""
+        self._cfg_dirty = False
+        st, scs = self._st, self.scs
+        e = st.f_exc
         st.f_enabled = (e - 16) in scs.enabled
         st.f_prio = scs.group(scs.priority(e))
         st.grp_mask = ~((1 << (scs.prigroup + 1)) - 1) & 0xFF
@@ -326,6 +336,8 @@ class Machine:
             p, pbase, gate = self._route(addr)
             self._gate(p, gate, addr)
             p.write(addr - pbase, size, value)
+            if p is not self.can:
+                self._cfg_dirty = True
             self._sync_out()
         except BaseException as exc:  # noqa: BLE001
             self._abort(exc)
@@ -548,6 +560,7 @@ class Machine:
         self.stop_at = stop
         self._st.stopped = 0
         self.emulating = True
+        self._cfg_dirty = True
         self._sync_out()
         try:
             uc._hook_exception = None
