@@ -150,6 +150,26 @@ def test_lockstep_is_repeatable_bit_for_bit(builds, law_dir):
     assert a[3] == b[3]                       # (isr, law, busy, latency) cycles of every step
 
 
+@pytest.mark.parametrize("board", ["f405", "f100"])
+def test_serial_fast_path_is_the_python_models_cycle_for_cycle(board, builds, law_dir, monkeypatch):
+    """The C hook's USART1/NVIC/WFI fast path (hil/emu/fast.py) against the Python models
+    alone (UPRISE_EMU_SLOW=1): same torques and the same (ISR, law, busy, latency) cycles of
+    every step, and both repeat bit for bit."""
+    fast = closed_loop(builds[board].elf, board, "serial", law_dir, steps=300)
+    again = closed_loop(builds[board].elf, board, "serial", law_dir, steps=300)
+    monkeypatch.setenv("UPRISE_EMU_SLOW", "1")
+    slow = closed_loop(builds[board].elf, board, "serial", law_dir, steps=300)
+    for r in (fast, again, slow):
+        assert r[0]["pass"] and r[0]["cffi_check"]["bit_mismatches"] == 0
+    fp, sp = fast[1]["emulator_fast_path"], slow[1]["emulator_fast_path"]
+    assert fp["on"] and fp["entries"] > 0.9 * fast[1]["exceptions_taken"] and fp["wfi_wakes"] > 10 * 300  # it did the work
+    assert not sp["on"] and sp["entries"] == sp["returns"] == sp["wfi_wakes"] == 0
+    assert fast[2] == again[2] == slow[2]
+    assert fast[3] == again[3] == slow[3]
+    for k in ("exceptions_taken", "stack_high_water_bytes", "usart", "emulated_s"):
+        assert fast[1][k] == slow[1][k], k
+
+
 # -- direct CAN host for the fault tests ---------------------------------------------------------
 class CanHost:
     def __init__(self, law_dir, channel):

@@ -357,3 +357,91 @@ def test_cycle_model_fpu_classes():
     assert m4.block_cost(enc(0xEE00, 0x0A81)).cycles == 3                 # vmla.f32
     assert m4.block_cost(enc(0xED90, 0x0A00)).cycles == 2                 # vldr
     assert m4.block_cost(enc(0xED2D, 0x8A02)).cycles == 3                 # vpush {s16-s17}
+
+
+# -- the serial fast path (hil/emu/fast.py): the C side of USART1 against the same rules -------
+class CBus:
+    """USART1 registers through the C hook's callbacks, as the firmware's accesses reach them."""
+
+    def __init__(self, m):
+        import ctypes
+
+        from hil.emu import fast
+
+        self.m, self.lib, self.ct = m, fast._LIB, ctypes
+        self.ref = m._hook._ref
+        self.lib.uprise_usart_read.restype = ctypes.c_uint64
+        self.lib.uprise_usart_read.argtypes = (ctypes.c_void_p, ctypes.c_uint64, ctypes.c_uint, ctypes.c_void_p)
+        self.lib.uprise_usart_write.argtypes = (ctypes.c_void_p, ctypes.c_uint64, ctypes.c_uint, ctypes.c_uint64,
+                                                ctypes.c_void_p)
+        self.lib.uprise_usart_time.argtypes = (ctypes.c_void_p,)
+        m._cfg_dirty = True
+        m._sync_out()
+
+    def read(self, off):
+        return self.lib.uprise_usart_read(None, off, 4, self.ref)
+
+    def write(self, off, v):
+        self.lib.uprise_usart_write(None, off, 4, v, self.ref)
+
+    def at(self, cyc):
+        self.m.cyc = cyc
+        return self.lib.uprise_usart_time(self.ref)
+
+
+def test_usart_fast_path_keeps_the_flag_semantics(elves):
+    m = machine(elves, "f405")
+    assert m.fast and m.fast_stats()["on"]
+    u = usart_ready(m)
+    u.nominal_baud = 1_000_000
+    u.write(0x08, 4, 16)
+    u.write(0x0C, 4, (1 << 13) | (1 << 3) | (1 << 2) | (1 << 5))
+    u.checked_pins = True                     # usart_ready muxed the pins; Python checked them once
+    bus = CBus(m)
+    before = m.fast_stats()["register_accesses"]
+    t = u.schedule_rx(m.cyc, b"\x11\x22")
+    assert bus.at(t - 1) == 0 and bus.read(0) & 0x20 and m._st.f_line and m._st.f_pending   # RXNE, line, pending
+    assert bus.at(t) == 0
+    sr = bus.read(0)
+    assert sr & 0x08 and sr & 0x20 and m.usart.stats["rx_overruns"] == 1                    # ORE: second byte lost
+    assert bus.read(4) == 0x11                                                             # DR keeps the first
+    assert not bus.read(0) & 0x28 and not m._st.f_line                                     # SR-then-DR clears both
+    assert bus.read(0) & 0xC0 == 0xC0
+    bus.write(4, 0x55)
+    assert bus.read(0) & 0xC0 == 0x80                                                      # TXE=1, TC=0
+    bus.write(4, 0x66)
+    assert not bus.read(0) & 0x80                                                          # holding register full
+    assert m.fast_stats()["register_accesses"] - before == 9                               # all served in C
+    sent = []
+    u.on_tx = lambda b, c: sent.append((b, c))
+    end = u.shift_until
+    assert bus.at(end) == 1                    # every byte handed over at once unless told otherwise
+    u.drain_tx()
+    assert sent == [(0x55, end)] and not bus.read(0) & 0x40 and bus.read(0) & 0x80       # 0x66 shifting: TXE
+    u.hand_over_on(0)
+    assert bus.at(u.shift_until) == 0         # 0x66 is not a packet end: batched
+    assert bus.read(0) & 0xC0 == 0xC0 and u.stats["tx_bytes"] == 2
+    u.drain_tx()
+    assert [b for b, _ in sent] == [0x55, 0x66]
+    # what the C side does not cover goes to the Python model, errors included
+    bus.write(0x0C, (1 << 13) | (1 << 3) | (1 << 2) | (1 << 5) | (1 << 7))               # TXEIE: line from TXE
+    assert m._st.f_line
+    u.write(4, 4, 1)
+    u.write(4, 4, 2)
+    m.emulating = True                         # as inside emu_start: the callback keeps the error
+    bus.write(4, 3)                            # DR written while TXE = 0: the Python model's violation
+    m.emulating = False
+    assert isinstance(m._error, EmuError) and "DR written while TXE = 0" in str(m._error)
+
+
+def test_usart_fast_path_leaves_undeliverable_bytes_to_python(elves):
+    m = machine(elves, "f405")
+    u = usart_ready(m)
+    u.nominal_baud = 1_000_000
+    u.write(0x08, 4, 16)
+    u.write(0x0C, 4, (1 << 13) | (1 << 3) | (1 << 2) | (1 << 5))
+    bus = CBus(m)                              # pins not checked yet: the first byte is Python's
+    t = u.schedule_rx(m.cyc, b"\x11")
+    assert bus.at(t) == 2 and u.rx_pending() == 1
+    u.on_time(t)
+    assert u.checked_pins and u.read(4, 4) == 0x11 and u.rx_pending() == 0

@@ -436,6 +436,18 @@ void uprise_iwdg_write(void *uc, uint64_t off, unsigned size, uint64_t value, vo
     s->py_write(s->iw_base + off, size, value);
 }
 
+/* What the block hook does for USART1 at a block boundary (for the model tests):
+ * bit 0 a sent byte must be handed over now, bit 1 Python must deliver a received byte. */
+int uprise_usart_time(state_t *s)
+{
+    int r = 0;
+    if (s->rxq_head != s->rxq_tail && s->rxq_at[s->rxq_head & s->rxq_mask] <= s->cyc && !rx_deliver(s))
+        r |= 2;
+    if (s->u_shifting && s->u_shift_until <= s->cyc && tx_complete(s))
+        r |= 1;
+    return r;
+}
+
 size_t uprise_state_size(void) { return sizeof(state_t); }
 """
 

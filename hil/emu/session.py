@@ -133,6 +133,7 @@ class EmuSession:
             "stack_region_bytes": m.stack_reserved, "resets": [c for _, c in m.resets],
             "faults": m.faults[:20], "violations": m.violations[:20], "exceptions_taken": m.n_exceptions,
             "emulated_s": round(m.cyc / hz, 6), "emulator_cpu_s": round(self.cpu_s, 3),
+            "emulator_fast_path": m.fast_stats(),
             "emulator_cpu_us_per_step": round(self.cpu_s / len(self.steps) * 1e6, 1) if self.steps else None}
         names = ("isr", "law", "busy", "latency")
         for k, name in enumerate(names):
