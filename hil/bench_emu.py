@@ -1,6 +1,7 @@
 """Benchmark of `--dut emu`: lockstep steps/s and the device's cycle figures, per board and link.
 
     python3 -m hil.bench_emu [--steps N] [--boards f405,f103,f100] [--links serial,can] [--scenario NAME]
+                             [--functions K]
 
 For each board and link (``serial``: USART1 over a pty; ``can``: bxCAN on python-can's
 in-process ``virtual`` bus; ``socketcan:vcan0`` with ``--links vcan0`` inside ``hil vcan-run``)
@@ -8,7 +9,10 @@ it runs the closed loop with every torque checked and prints: steps/s (wall, thi
 the emulator thread's CPU time per step (its own cost, less sensitive to other load),
 cycles per step in the ISR path / the law / busy (mean and max), the COMMIT -> TORQUE
 latency in emulated time, and the painted-stack high-water mark. Numbers move with the load
-of the machine: quote them with the load they were measured under.
+of the machine: quote them with the load they were measured under. ``--functions K`` also
+prints, per board and link, the K functions of the firmware that take the most busy cycles
+per step (every basic block's cycles attributed to the function it starts in; the rest of
+the busy cycles is exception entry/exit).
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ import uuid
 from pathlib import Path
 
 
-def run_one(board: str, link: str, law_dir: Path, build, steps: int, scenario: str) -> dict:
+def run_one(board: str, link: str, law_dir: Path, build, steps: int, scenario: str, functions: int = 0) -> dict:
     from hil.dut_emu import EmuDut
     from hil.links import parse_link
     from hil.runner import RunOptions, Runner, load_law
@@ -32,9 +36,17 @@ def run_one(board: str, link: str, law_dir: Path, build, steps: int, scenario: s
     opts = RunOptions(steps=steps, reply_timeout=10.0, tolerance=law.tolerance, progress=False,
                       deadline=float("inf"))
     with EmuDut(build.elf, board, control_hz=sc.config.rate.control_hz) as dut:
-        with parse_link(dut.start(spec_link)) as lk:
+        spec = dut.start(spec_link)
+        if functions:
+            dut.session.call(lambda m: m.profile_functions())
+            busy0 = dut.session.call(lambda m: m.cyc - m.sleep_cycles)
+        with parse_link(spec) as lk:
             rep = Runner(sc, lk, law, opts, label=f"emu {board}").run()
         prof = dut.profile()
+        if functions:
+            fc = dut.session.call(lambda m: m.function_cycles())
+            prof["functions"] = {"busy": dut.session.call(lambda m: m.cyc - m.sleep_cycles) - busy0,
+                                 "by_function": sorted(fc.items(), key=lambda kv: -kv[1])}
     return {"board": board, "link": link, "pass": rep["pass"], "steps": rep["steps"],
             "steps_per_s": rep["steps_per_s"], "bit_mismatches": rep["cffi_check"]["bit_mismatches"],
             "profile": prof}
@@ -51,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--boards", default="f405,f103,f100")
     ap.add_argument("--links", default="serial,can", help="serial, can (virtual bus), or socketcan:IFACE")
     ap.add_argument("--scenario", default="paper-stabilize")
+    ap.add_argument("--functions", type=int, default=0, metavar="K",
+                    help="also print the K costliest firmware functions (busy cycles per step)")
     a = ap.parse_args(argv)
     try:
         with tempfile.TemporaryDirectory(prefix="uprise-bench-emu-") as tmp:
@@ -61,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
                 for link in a.links.split(","):
                     if link != "serial" and board == "f100":
                         continue            # the value line has no CAN
-                    rows.append(run_one(board, link, law, build, a.steps, a.scenario))
+                    rows.append(run_one(board, link, law, build, a.steps, a.scenario, a.functions))
     except UserError as exc:
         print(f"hil bench-emu: {exc}", file=sys.stderr)
         return 2
@@ -85,6 +99,16 @@ def main(argv: list[str] | None = None) -> int:
               f"{mm('busy'):>17}{(p.get('latency_us') or {}).get('p50', 0):>12.1f}{p['stack_high_water_bytes']:>9}")
     print("cycles: mean/max per control step (ISR path = all exception handlers incl. entry/exit; busy = not "
           "sleeping); latency: end of COMMIT frame -> end of TORQUE frame, emulated time")
+    for r in rows:
+        f = r["profile"].get("functions")
+        if not f:
+            continue
+        n = max(1, r["steps"])
+        total = sum(c for _, c in f["by_function"])
+        print(f"\n{r['board']} {r['link']}: busy cycles per step by function ({f['busy'] / n:.0f} busy, of which "
+              f"{(f['busy'] - total) / n:.0f} exception entry/exit)")
+        for name, c in f["by_function"][:a.functions]:
+            print(f"  {c / n:>9.0f}  {100 * c / f['busy']:5.1f} %  {name}")
     return 0 if all(r["pass"] and r["bit_mismatches"] == 0 for r in rows) else 1
 
 

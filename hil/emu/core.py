@@ -17,6 +17,7 @@ with UC_ERR_EXCEPTION, which is where the return is performed.
 """
 from __future__ import annotations
 
+import bisect
 import ctypes
 import os
 import struct
@@ -126,9 +127,12 @@ class Machine:
             symtab = ef.get_section_by_name(".symtab")
             if symtab is None:
                 raise EmuError(f"{elf}: no symbol table (the emulator needs _sstack/_estack and the handlers)")
+            self._func_syms = {}
             for s in symtab.iter_symbols():
                 if s.name:
                     self.symbols[s.name] = s["st_value"]
+                    if s["st_info"]["type"] == "STT_FUNC":
+                        self._func_syms[s.name] = (s["st_value"], s["st_size"])
         for need in ("_estack", "_sstack", "Reset_Handler"):
             if need not in self.symbols:
                 raise EmuError(f"{elf}: symbol {need} missing: not a uprise firmware image")
@@ -525,6 +529,37 @@ class Machine:
     sleep_cycles = _counter("sleep_cycles")
     n_exceptions = _counter("n_exceptions")
     del _counter
+
+    def profile_functions(self, on: bool = True) -> None:
+        """Count the cycles of every basic block by its start address (for function_cycles)."""
+        if on:
+            self._prof = (ctypes.c_uint64 * len(self._hook.cost))()
+            self._st.prof = ctypes.cast(self._prof, ctypes.POINTER(ctypes.c_uint64))
+        else:
+            self._st.prof = None
+
+    def function_cycles(self) -> dict[str, int]:
+        """Cycles per function of the ELF since profile_functions() (blocks attributed by
+        their start address; exception entry/exit and sleep are reported apart)."""
+        out: dict[str, int] = {}
+        prof = getattr(self, "_prof", None)
+        if prof is None:
+            return out
+        ranges = self._func_ranges()
+        starts = [r[0] for r in ranges]
+        for slot, c in enumerate(prof):
+            if not c:
+                continue
+            addr = FLASH_BASE + 2 * slot
+            i = bisect.bisect_right(starts, addr) - 1
+            name = ranges[i][2] if i >= 0 and addr < ranges[i][1] else f"0x{addr:08x}"
+            out[name] = out.get(name, 0) + c
+        return out
+
+    def _func_ranges(self) -> list[tuple[int, int, str]]:
+        if not hasattr(self, "_funcs"):
+            self._funcs = sorted((v & ~1, (v & ~1) + max(2, size), n) for n, (v, size) in self._func_syms.items())
+        return self._funcs
 
     def fast_stats(self) -> dict:
         st = self._st

@@ -76,6 +76,7 @@ typedef struct {
     uint64_t u_shift_until, tx_bytes, txo_head, txo_tail, txo_mask;
     uint64_t *txo_at;
     uint8_t *txo_b;
+    uint64_t *prof;                                 /* cycles per block start (NULL: off) */
 } state_t;
 
 static void stop(void *uc, state_t *s)
@@ -268,6 +269,8 @@ void uprise_block_hook(void *uc, uint64_t addr, uint32_t size, void *user)
     if (addr != s->prev_end) {
         c += s->penalty;
     }
+    if (s->prof && addr >= s->base && slot < s->n_slots)
+        s->prof[slot] += c;
     s->cyc += c;
     s->last_block = c;
     s->prev_end = addr + size;
@@ -509,7 +512,8 @@ class State(ctypes.Structure):
                 *_f("u_tdr_full u_tdr u_shifting u_shift_byte u_frame u_tx_stop_any u_tx_stop_byte pad3",
                     ctypes.c_uint32),
                 *_f("u_shift_until tx_bytes txo_head txo_tail txo_mask", ctypes.c_uint64),
-                ("txo_at", ctypes.POINTER(ctypes.c_uint64)), ("txo_b", ctypes.POINTER(ctypes.c_uint8))]
+                ("txo_at", ctypes.POINTER(ctypes.c_uint64)), ("txo_b", ctypes.POINTER(ctypes.c_uint8)),
+                ("prof", ctypes.POINTER(ctypes.c_uint64))]
 
 
 def _library() -> ctypes.CDLL:
