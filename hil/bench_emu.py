@@ -1,7 +1,7 @@
 """Benchmark of `--dut emu`: lockstep steps/s and the device's cycle figures, per board and link.
 
     python3 -m hil.bench_emu [--steps N] [--boards f405,f103,f100] [--links serial,can] [--scenario NAME]
-                             [--functions K]
+                             [--functions K] [--reference]
 
 For each board and link (``serial``: USART1 over a pty; ``can``: bxCAN on python-can's
 in-process ``virtual`` bus; ``socketcan:vcan0`` with ``--links vcan0`` inside ``hil vcan-run``)
@@ -12,7 +12,9 @@ latency in emulated time, and the painted-stack high-water mark. Numbers move wi
 of the machine: quote them with the load they were measured under. ``--functions K`` also
 prints, per board and link, the K functions of the firmware that take the most busy cycles
 per step (every basic block's cycles attributed to the function it starts in; the rest of
-the busy cycles is exception entry/exit).
+the busy cycles is exception entry/exit). ``--reference`` runs every row a second time
+with the Python models alone (the C hook's serial fast path off, as UPRISE_EMU_SLOW=1 does)
+and prints both: the same cycle figures, the speed-up in one run under one load.
 """
 from __future__ import annotations
 
@@ -24,7 +26,8 @@ import uuid
 from pathlib import Path
 
 
-def run_one(board: str, link: str, law_dir: Path, build, steps: int, scenario: str, functions: int = 0) -> dict:
+def run_one(board: str, link: str, law_dir: Path, build, steps: int, scenario: str, functions: int = 0,
+            fast: bool = True) -> dict:
     from hil.dut_emu import EmuDut
     from hil.links import parse_link
     from hil.runner import RunOptions, Runner, load_law
@@ -35,7 +38,7 @@ def run_one(board: str, link: str, law_dir: Path, build, steps: int, scenario: s
     spec_link = {"serial": "serial", "can": f"virtual:bench-{uuid.uuid4().hex[:8]}"}.get(link, link)
     opts = RunOptions(steps=steps, reply_timeout=10.0, tolerance=law.tolerance, progress=False,
                       deadline=float("inf"))
-    with EmuDut(build.elf, board, control_hz=sc.config.rate.control_hz) as dut:
+    with EmuDut(build.elf, board, control_hz=sc.config.rate.control_hz, fast=fast) as dut:
         spec = dut.start(spec_link)
         if functions:
             dut.session.call(lambda m: m.profile_functions())
@@ -47,7 +50,7 @@ def run_one(board: str, link: str, law_dir: Path, build, steps: int, scenario: s
             fc = dut.session.call(lambda m: m.function_cycles())
             prof["functions"] = {"busy": dut.session.call(lambda m: m.cyc - m.sleep_cycles) - busy0,
                                  "by_function": sorted(fc.items(), key=lambda kv: -kv[1])}
-    return {"board": board, "link": link, "pass": rep["pass"], "steps": rep["steps"],
+    return {"board": board, "link": link + ("" if fast else " (py)"), "pass": rep["pass"], "steps": rep["steps"],
             "steps_per_s": rep["steps_per_s"], "bit_mismatches": rep["cffi_check"]["bit_mismatches"],
             "profile": prof}
 
@@ -65,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="paper-stabilize")
     ap.add_argument("--functions", type=int, default=0, metavar="K",
                     help="also print the K costliest firmware functions (busy cycles per step)")
+    ap.add_argument("--reference", action="store_true",
+                    help="also run every row with the Python models alone (fast path off)")
     a = ap.parse_args(argv)
     try:
         with tempfile.TemporaryDirectory(prefix="uprise-bench-emu-") as tmp:
@@ -76,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
                     if link != "serial" and board == "f100":
                         continue            # the value line has no CAN
                     rows.append(run_one(board, link, law, build, a.steps, a.scenario, a.functions))
+                    if a.reference:
+                        rows.append(run_one(board, link, law, build, a.steps, a.scenario, fast=False))
     except UserError as exc:
         print(f"hil bench-emu: {exc}", file=sys.stderr)
         return 2

@@ -28,7 +28,8 @@ class EmuSpec(str):
 
 
 class EmuDut:
-    def __init__(self, elf, board: str = "f405", control_hz: float = 1000.0, strict: bool = True):
+    def __init__(self, elf, board: str = "f405", control_hz: float = 1000.0, strict: bool = True,
+                 fast: bool | None = None):
         from hil.emu import EmuSession, Machine
 
         if board not in BOARDS:
@@ -37,7 +38,7 @@ class EmuDut:
         if not self.elf.is_file():
             raise UserError(f"firmware image {self.elf} not found: build it with codegen build --target stm32")
         self.board = board
-        self.machine = Machine(self.elf, board, strict=strict)
+        self.machine = Machine(self.elf, board, strict=strict, fast=fast)
         self.session = EmuSession(self.machine, control_hz)
         self.spec: str | None = None
 

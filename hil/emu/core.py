@@ -54,7 +54,7 @@ RESET_CAUSE_FLAG = {"IWDG": 1 << 29, "SYSRESETREQ": 1 << 28}
 class Machine:
     """One emulated STM32 (``board``: f405 | f103 | f100) running ``elf``."""
 
-    def __init__(self, elf, board: str, *, hse_present: bool = True, strict: bool = True):
+    def __init__(self, elf, board: str, *, hse_present: bool = True, strict: bool = True, fast: bool | None = None):
         if board not in BOARDS:
             raise EmuError(f"no emulator model of board {board!r}; choose {', '.join(BOARDS)}")
         self.spec: BoardSpec = BOARDS[board]
@@ -71,7 +71,8 @@ class Machine:
         self._fault_pending: int | None = None
         self.sleeping = False
         self.ipsr = 0
-        self.fast = not os.environ.get("UPRISE_EMU_SLOW")
+        # the serial fast path in the C hook (hil/emu/fast.py); off: the Python models alone
+        self.fast = (not os.environ.get("UPRISE_EMU_SLOW")) if fast is None else fast
         self._cfg_dirty = True
         self._load(elf)
         self.uc = uc = Uc(UC_ARCH_ARM, UC_MODE_THUMB)
