@@ -237,7 +237,10 @@ class Machine:
             scs.lines.discard(e - 16)
 
     def _sync_out(self) -> None:
-        """Python -> C after Python model code ran: the exception state the C hook decides on."""
+        """Python -> C after Python model code ran: the exception state the C hook decides on.
+        A stale py_block = 1 only sends the decision to Python; Python adds a pending
+        exception only through SCS.pend, whose irq_changed() stops the core at the next block
+        boundary, before the hook looks at py_block (and active ones only in _take)."""
         st, scs = self._st, self.scs
         e = st.f_exc
         st.f_pending = e in scs.pending
@@ -247,8 +250,9 @@ class Machine:
             self._sync_cfg()
 
     def _sync_cfg(self) -> None:
-        """Python -> C: configuration (priorities, enables, clocks, USART set-up). Done before
-        every emulation pass and after Python register writes other than bxCAN's."""
+        """Python -> C: configuration (priorities, enables, clocks, USART set-up). Done after
+        Python register writes other than bxCAN's and IWDG's, and before an emulation pass
+        after anything else that may change it (a reset, a clock switch, RCC or USART events)."""
         self._cfg_dirty = False
         st, scs = self._st, self.scs
         e = st.f_exc
@@ -324,12 +328,15 @@ class Machine:
     def _mmio_read(self, uc, offset, size, base):
         addr = base + offset
         try:
-            self._sync_in()
             p, pbase, gate = self._route(addr)
+            if p is self.scs or p is self.usart:      # the models that see the C hook's state
+                self._sync_in()
+                self._gate(p, gate, addr)
+                v = p.read(addr - pbase, size)
+                self._sync_out()
+                return v
             self._gate(p, gate, addr)
-            v = p.read(addr - pbase, size)
-            self._sync_out()
-            return v
+            return p.read(addr - pbase, size)
         except BaseException as exc:  # noqa: BLE001 -- re-raised after emu_start (a callback cannot raise)
             self._abort(exc)
             return 0
@@ -337,13 +344,20 @@ class Machine:
     def _mmio_write(self, uc, offset, size, value, base):
         addr = base + offset
         try:
-            self._sync_in()
             p, pbase, gate = self._route(addr)
+            if p is self.scs or p is self.usart:
+                self._sync_in()
+                self._gate(p, gate, addr)
+                p.write(addr - pbase, size, value)
+                self._cfg_dirty = True
+                self._sync_out()
+                return
             self._gate(p, gate, addr)
             p.write(addr - pbase, size, value)
-            if p is not self.can:
-                self._cfg_dirty = True
-            self._sync_out()
+            # a new pending exception stops the core before the C hook could take one (irq_changed);
+            # clocks, pins and wait states are configuration the hook needs
+            if p is not self.can and p is not self.iwdg:
+                self._sync_cfg()
         except BaseException as exc:  # noqa: BLE001
             self._abort(exc)
 
@@ -360,6 +374,7 @@ class Machine:
 
     def set_clock(self, hz: int) -> None:
         self.hz = hz
+        self._cfg_dirty = True
 
     def pc_hint(self) -> int:
         try:
@@ -445,6 +460,7 @@ class Machine:
         self.resets.append((self.cyc, cause))
         if self.emulating:
             raise EmuError("reset requested during emulation")
+        self._cfg_dirty = True
         self.rcc.system_reset(RESET_CAUSE_FLAG.get(cause, 0))
         for p in (self.scs, self.flash, self.pwr, self.usart, self.iwdg, self.can, self.afio, *self.gpio.values()):
             if p is not None:
@@ -577,7 +593,10 @@ class Machine:
                 self.system_reset(cause)
             now = self.cyc
             for p in self.timed:
-                if p.next_at is not None and p.next_at <= now:
+                n = p.next_at
+                if n is not None and n <= now:
+                    if p is self.rcc or p is self.usart:
+                        self._cfg_dirty = True        # clocks became ready, USART pins checked
                     p.on_time(now)
             if self._reset_pending or self._yield:
                 continue
@@ -596,7 +615,6 @@ class Machine:
         self.stop_at = stop
         self._st.stopped = 0
         self.emulating = True
-        self._cfg_dirty = True
         self._sync_out()
         try:
             uc._hook_exception = None

@@ -39,10 +39,16 @@ class Iwdg(Peripheral):
         self.reload_at = 0
         self.busy_until = {0: 0, 1: 0}      # PVU, RVU
         self.refreshes = 0
+        self._period_key = None             # (PR, RLR, core Hz) of the cached period
 
     @property
     def next_at(self) -> int | None:
-        return self.reload_at + (self.rlr + 1) * self.count_cycles() if self.running else None
+        if not self._st.iw_running:
+            return None
+        key = (self.pr, self.rlr, self.m.hz)
+        if key != self._period_key:
+            self._period_key, self._period = key, (self.rlr + 1) * self.count_cycles()
+        return self._st.iw_reload_at + self._period
 
     @next_at.setter
     def next_at(self, _v) -> None:

@@ -127,8 +127,12 @@ class Usart(Peripheral):
 
     @property
     def next_at(self) -> int | None:
-        t = [x for x in (self.shift_until, self._rx_head()) if x is not None]
-        return min(t) if t else None
+        st = self._st
+        rx = self._rq.rxq_at[st.rxq_head & st.rxq_mask] if st.rxq_head != st.rxq_tail else None
+        if st.u_shifting:
+            su = st.u_shift_until
+            return su if rx is None or su < rx else rx
+        return rx
 
     @next_at.setter
     def next_at(self, _v) -> None:
