@@ -308,18 +308,23 @@ def test_can_clock_never_enabled_is_a_loud_failure(law_dir, tmp_path, monkeypatc
 
 
 # -- command line -----------------------------------------------------------------------------
-def test_hil_run_cli_reports_cycles_and_stack(law_dir, tmp_path):
+@pytest.mark.parametrize("board,link,mhz", [("f103", "virtual", 72), ("f405", "serial", 168), ("f100", "serial", 24)])
+def test_hil_run_cli_reports_cycles_and_stack(board, link, mhz, law_dir, tmp_path):
     js = tmp_path / "rep.json"
-    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", SCENARIO, "--dut", "emu", "--board", "f103",
-                        "--link", f"virtual:cli-{uuid.uuid4().hex[:8]}", "--law", str(law_dir), "--steps", "300",
+    link = f"virtual:cli-{uuid.uuid4().hex[:8]}" if link == "virtual" else link
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", SCENARIO, "--dut", "emu", "--board", board,
+                        "--link", link, "--law", str(law_dir), "--steps", "300",
                         "--timeout-ms", "10000", "--json", str(js)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, (r.stdout, r.stderr)
     rep = json.loads(js.read_text())
     assert rep["pass"] and rep["dut"] == "emu" and rep["cffi_check"]["bit_mismatches"] == 0
     p = rep["device_profile"]
-    assert p["board"] == "f103" and p["sysclk_hz"] == 72_000_000 and p["replies"] == 300
-    assert p["law_cycles"]["max"] > 0 and p["isr_cycles"]["max"] > 0 and p["stack_high_water_bytes"] > 0
-    assert "emulator (f103, 72 MHz): cycles per step" in r.stdout
+    assert p["board"] == board and p["sysclk_hz"] == mhz * 1_000_000 and p["replies"] == 300
+    assert p["law_cycles"]["max"] > 0 and p["isr_cycles"]["max"] > 0 and p["busy_cycles"]["max"] > 0
+    assert 0 < p["stack_high_water_bytes"] < p["stack_region_bytes"]
+    assert {"exception_entry", "exception_exit", "flash_ws_non_sequential", "taken_branch_penalty"} <= set(p["cycle_model"])
+    assert p["emulator_fast_path"]["on"] and (link != "serial" or p["emulator_fast_path"]["entries"] > 0)
+    assert f"emulator ({board}, {mhz} MHz): cycles per step" in r.stdout
 
 
 @pytest.mark.parametrize("argv,message", [
