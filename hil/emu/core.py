@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import bisect
 import ctypes
+import operator
 import os
 import struct
 
@@ -227,14 +228,15 @@ class Machine:
             st.f_active = 0
             scs.active.append(e)
             self.ipsr = e
+        pend, lines = scs.pending, scs.lines
         if st.f_pending:
-            scs.pending.add(e)
-        else:
-            scs.pending.discard(e)
+            pend.add(e)
+        elif pend:
+            pend.discard(e)
         if st.f_line:
-            scs.lines.add(e - 16)
-        else:
-            scs.lines.discard(e - 16)
+            lines.add(e - 16)
+        elif lines:
+            lines.discard(e - 16)
 
     def _sync_out(self) -> None:
         """Python -> C after Python model code ran: the exception state the C hook decides on.
@@ -245,7 +247,8 @@ class Machine:
         e = st.f_exc
         st.f_pending = e in scs.pending
         st.f_line = (e - 16) in scs.lines
-        st.py_block = bool(scs.active) or any(x != e and scs._ready(x) for x in scs.pending)
+        pend = scs.pending
+        st.py_block = bool(scs.active) or (bool(pend) and any(x != e and scs._ready(x) for x in pend))
         if self._cfg_dirty:
             self._sync_cfg()
 
@@ -539,7 +542,7 @@ class Machine:
         return self._st.blocks
 
     def _counter(name):  # noqa: N805 -- a property factory used in the class body
-        return property(lambda self: getattr(self._st, name), lambda self, v: setattr(self._st, name, v))
+        return property(operator.attrgetter(f"_st.{name}"), lambda self, v: setattr(self._st, name, v))
 
     isr_cycles = _counter("isr_cycles")          # cycles in exception handlers (entry to final exit)
     _isr_start = _counter("isr_start")
@@ -620,7 +623,8 @@ class Machine:
             uc._hook_exception = None
             status = _uclib.uc_emu_start(uc._uch, self.pc | 1, 0x1FFFFFFE, 0, 0)
             self._sync_in()
-            self.usart.drain_tx()
+            if self._st.txo_head != self._st.txo_tail:
+                self.usart.drain_tx()
             if status != 0:
                 raise UcError(status)
             if self._error is not None:
@@ -753,7 +757,7 @@ class Machine:
             self.cyc += self.model.exc_entry
         self.scs.on_entry(exc)
         self.ipsr = exc
-        self.n_exceptions += 1
+        self._st.n_exceptions += 1
         self.pc = vec & ~1
         self._st.prev_end = self.pc
 

@@ -9,6 +9,8 @@ A PR/RLR write while locked is ignored by silicon: a driver error here.
 """
 from __future__ import annotations
 
+import operator
+
 from .periph import Peripheral
 
 

@@ -21,6 +21,8 @@ the rules above; this class is the reference and does everything else.
 """
 from __future__ import annotations
 
+import operator
+
 from .periph import EmuError, Peripheral
 
 SR_ORE, SR_RXNE, SR_TC, SR_TXE = 1 << 3, 1 << 5, 1 << 6, 1 << 7
@@ -45,7 +47,7 @@ class Usart(Peripheral):
         super().__init__(machine, base)
 
     def _c(name):  # noqa: N805 -- a property factory used in the class body
-        return property(lambda self: getattr(self._st, name), lambda self, v: setattr(self._st, name, v))
+        return property(operator.attrgetter(f"_st.{name}"), lambda self, v: setattr(self._st, name, v))
 
     sr = _c("u_sr")
     dr_rx = _c("u_dr")
