@@ -1,12 +1,33 @@
-"""The per-basic-block hook in C, and direct register access: the emulator's hot path.
+"""The emulator's hot path in C: the per-basic-block hook, and the serial fast path.
 
 A Python block hook costs ~1.4 us per block, and the firmware runs ~5,000 blocks per
-serial control step. This module compiles a 40-line C hook (``cc -O2 -shared``, once per
-source hash, into ~/.cache/uprise) that adds each block's cost from a table filled by
-hil/emu/cycles.py (a Python callback only on the first sight of a block), adds the taken-
-branch penalty, and stops the emulation when the cycle count reaches ``stop_at`` or when a
-masked interrupt becomes unmasked. ``Regs`` reads/writes core registers through the
-unicorn C API without the binding's per-call dispatch.
+serial control step. This module compiles a small C library (``cc -O2 -shared -Wall
+-Wextra -Werror``, once per source hash, into ~/.cache/uprise) whose block hook adds each
+block's cost from a table filled by hil/emu/cycles.py (a Python callback only on the first
+sight of a block), adds the taken-branch penalty, and stops the emulation when the cycle
+count reaches ``stop_at`` or when a masked interrupt becomes unmasked.
+
+The serial fast path. A request over USART1 is ~60 bytes, each an RX interrupt, a wake-up
+of the main loop and a WFI; in Python that was ~75 exception entries and returns per step
+(~4 ms of CPU). The C side does the common case itself, by the same rules as the Python
+models (which remain the reference, and do everything else):
+- USART1 (hil/emu/usart.py): SR/DR/CR1 reads, DR/CR1 writes, the receive queue delivered
+  at each byte's arrival cycle (RXNE, ORE), the transmit shift register (TXE, TC), the
+  interrupt line; sent bytes go to a ring that Python hands to ``on_tx`` in order;
+- IWDG: the refresh key of a running watchdog;
+- NVIC/core (hil/emu/core.py): entry to the USART1 handler from thread mode at a block
+  boundary (8-word frame, STKALIGN, EXC_RETURN 0xFFFFFFF9, entry cycles) when its group
+  priority beats PRIMASK/BASEPRI and Python has no exception active or pending; the
+  return from it when nothing is left to tail-chain (exit cycles, ISR cycles);
+- WFI: when the next event before Python's ``stop_at`` is a USART1 byte (in or out), the
+  core sleeps to it here (sleep cycles counted), and wakes as B1.5.19 says.
+Anything else (FP or process-stack frames, a frame outside the stack, nesting, another
+exception pending, a register the C side does not serve, a rule broken) is handed to
+Python, which first takes over the C side's state (Machine._sync_in). Time still advances
+only with executed cycles: a run is cycle-for-cycle the same as with the Python models
+alone (``UPRISE_EMU_SLOW=1``; tests/test_emu_firmware.py checks it).
+``Regs``/``RegBatch`` read/write core registers through the unicorn C API without the
+binding's per-call dispatch.
 """
 from __future__ import annotations
 
@@ -454,6 +475,7 @@ int uprise_usart_time(state_t *s)
 size_t uprise_state_size(void) { return sizeof(state_t); }
 """
 
+CFLAGS = ("-O2", "-shared", "-fPIC", "-Wall", "-Wextra", "-Werror")
 MISS_T = ctypes.CFUNCTYPE(ctypes.c_uint32, ctypes.c_uint64, ctypes.c_uint32)
 
 
@@ -517,7 +539,7 @@ class State(ctypes.Structure):
 
 
 def _library() -> ctypes.CDLL:
-    digest = hashlib.sha256(C_SOURCE.encode()).hexdigest()[:16]
+    digest = hashlib.sha256((C_SOURCE + " ".join(CFLAGS)).encode()).hexdigest()[:16]
     cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "uprise"
     so = cache / f"emu-hook-{digest}.so"
     if not so.exists():
@@ -527,7 +549,7 @@ def _library() -> ctypes.CDLL:
         tmp = so.with_suffix(f".{os.getpid()}.tmp")
         cc = os.environ.get("CC", "cc")
         try:
-            r = subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(tmp), str(src)], capture_output=True, text=True)
+            r = subprocess.run([cc, *CFLAGS, "-o", str(tmp), str(src)], capture_output=True, text=True)
         except OSError as exc:
             raise UserError(f"--dut emu needs a C compiler for its block hook ({cc}: {exc.strerror}); "
                             f"install gcc") from None
