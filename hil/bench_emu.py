@@ -6,7 +6,9 @@
 For each board and link (``serial``: USART1 over a pty; ``can``: bxCAN on python-can's
 in-process ``virtual`` bus; ``socketcan:vcan0`` with ``--links vcan0`` inside ``hil vcan-run``)
 it runs the closed loop with every torque checked and prints: steps/s (wall, this machine),
-the emulator thread's CPU time per step (its own cost, less sensitive to other load),
+the emulator thread's CPU time per step (its own cost, less sensitive to other load), the
+whole process's CPU time per step (emulator + harness: 1e6 / it is the steps/s that one
+free core would give),
 cycles per step in the ISR path / the law / busy (mean and max), the COMMIT -> TORQUE
 latency in emulated time, and the painted-stack high-water mark. Numbers move with the load
 of the machine: quote them with the load they were measured under. ``--functions K`` also
@@ -22,6 +24,7 @@ import argparse
 import os
 import sys
 import tempfile
+import time
 import uuid
 from pathlib import Path
 
@@ -44,14 +47,16 @@ def run_one(board: str, link: str, law_dir: Path, build, steps: int, scenario: s
             dut.session.call(lambda m: m.profile_functions())
             busy0 = dut.session.call(lambda m: m.cyc - m.sleep_cycles)
         with parse_link(spec) as lk:
+            cpu0 = time.process_time()
             rep = Runner(sc, lk, law, opts, label=f"emu {board}").run()
+            cpu = time.process_time() - cpu0
         prof = dut.profile()
         if functions:
             fc = dut.session.call(lambda m: m.function_cycles())
             prof["functions"] = {"busy": dut.session.call(lambda m: m.cyc - m.sleep_cycles) - busy0,
                                  "by_function": sorted(fc.items(), key=lambda kv: -kv[1])}
     return {"board": board, "link": link + ("" if fast else " (py)"), "pass": rep["pass"], "steps": rep["steps"],
-            "steps_per_s": rep["steps_per_s"], "bit_mismatches": rep["cffi_check"]["bit_mismatches"],
+            "steps_per_s": rep["steps_per_s"], "process_cpu_us_per_step": cpu / max(1, rep["steps"]) * 1e6, "bit_mismatches": rep["cffi_check"]["bit_mismatches"],
             "profile": prof}
 
 
@@ -92,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         load = float("nan")
     print(f"--dut emu, {a.scenario}, {a.steps} lockstep steps each, every torque checked "
           f"(load average {load:.1f} on {os.cpu_count()} cores)")
-    print(f"{'board':<6}{'link':<16}{'pass':<6}{'steps/s':>9}{'cpu us/step':>13}{'ISR cyc':>15}{'law cyc':>15}"
+    print(f"{'board':<6}{'link':<16}{'pass':<6}{'steps/s':>9}{'cpu us/step':>13}{'proc us':>9}{'ISR cyc':>15}{'law cyc':>15}"
           f"{'busy cyc':>17}{'latency us':>12}{'stack B':>9}")
     for r in rows:
         p = r["profile"]
@@ -102,8 +107,10 @@ def main(argv: list[str] | None = None) -> int:
             return f"{v['mean']:.0f}/{v['max']}" if v else "-"
 
         print(f"{r['board']:<6}{r['link']:<16}{str(r['pass'] and r['bit_mismatches'] == 0):<6}"
-              f"{r['steps_per_s']:>9.0f}{p['emulator_cpu_us_per_step'] or 0:>13.0f}{mm('isr'):>15}{mm('law'):>15}"
+              f"{r['steps_per_s']:>9.0f}{p['emulator_cpu_us_per_step'] or 0:>13.0f}{r['process_cpu_us_per_step']:>9.0f}"
+              f"{mm('isr'):>15}{mm('law'):>15}"
               f"{mm('busy'):>17}{(p.get('latency_us') or {}).get('p50', 0):>12.1f}{p['stack_high_water_bytes']:>9}")
+    print("cpu us/step: the emulator thread; proc us: the whole process (emulator + harness) per step")
     print("cycles: mean/max per control step (ISR path = all exception handlers incl. entry/exit; busy = not "
           "sleeping); latency: end of COMMIT frame -> end of TORQUE frame, emulated time")
     for r in rows:
