@@ -445,3 +445,14 @@ def test_usart_fast_path_leaves_undeliverable_bytes_to_python(elves):
     assert bus.at(t) == 2 and u.rx_pending() == 1
     u.on_time(t)
     assert u.checked_pins and u.read(4, 4) == 0x11 and u.rx_pending() == 0
+
+
+def test_usart_receive_queue_overflow_is_loud(elves):
+    from hil.emu.fast import RXQ_SIZE
+
+    m = machine(elves, "f405")
+    u = usart_ready(m)
+    u.schedule_rx(m.cyc, bytes(RXQ_SIZE))
+    with pytest.raises(EmuError, match=f"more than {RXQ_SIZE} bytes scheduled ahead on RX"):
+        u.schedule_rx(m.cyc, b"\x00")
+    assert u.rx_pending() == RXQ_SIZE                  # nothing lost or overwritten
