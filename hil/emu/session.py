@@ -133,6 +133,7 @@ class EmuSession:
             "stack_region_bytes": m.stack_reserved, "resets": [c for _, c in m.resets],
             "faults": m.faults[:20], "violations": m.violations[:20], "exceptions_taken": m.n_exceptions,
             "emulated_s": round(m.cyc / hz, 6), "emulator_cpu_s": round(self.cpu_s, 3),
+            "emulator_fast_path": m.fast_stats(),
             "emulator_cpu_us_per_step": round(self.cpu_s / len(self.steps) * 1e6, 1) if self.steps else None}
         names = ("isr", "law", "busy", "latency")
         for k, name in enumerate(names):
@@ -197,6 +198,7 @@ class EmuSession:
         self._tx_pkt = bytearray()
         self._out = bytearray()
         self.m.usart.on_tx = self._uart_tx
+        self.m.usart.hand_over_on(0)         # a packet ends with 0x00: the reply check needs it at once
         return os.ttyname(slave)
 
     def _uart_tx(self, byte: int, cycle: int) -> None:
