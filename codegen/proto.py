@@ -280,6 +280,19 @@ def _template_env():
                               trim_blocks=True, lstrip_blocks=True)
 
 
+def crc_nibble_table(poly: int, width: int) -> list[int]:
+    """t[n]: an MSB-first CRC register of ``width`` bits holding n in its top nibble, after
+    four shift steps of ``poly``; a byte is then two lookups (uprise_proto.h)."""
+    top, mask = 1 << (width - 1), (1 << width) - 1
+    out = []
+    for n in range(16):
+        c = n << (width - 4)
+        for _ in range(4):
+            c = ((c << 1) ^ poly) & mask if c & top else (c << 1) & mask
+        out.append(c)
+    return out
+
+
 def render_c_header_text(schema: Schema, qformats: Mapping[str, int]) -> str:
     q = check_qformats(schema, qformats)
     msgs = []
@@ -295,6 +308,8 @@ def render_c_header_text(schema: Schema, qformats: Mapping[str, int]) -> str:
                      "e2e": m.e2e_profile, "data_id": m.e2e_data_id})
     return _template_env().get_template("uprise_proto.h.j2").render(
         schema=schema, messages=msgs, enums=schema.enums, qformats=q, e2e=schema.e2e,
+        crc8_nibble=[f"0x{v:02X}u" for v in crc_nibble_table(0x1D, 8)],
+        crc16_nibble=[f"0x{v:04X}u" for v in crc_nibble_table(0x1021, 16)],
         q_keys=[k for k in Q_KEYS if k in q], hash=schema_hash(schema, q))
 
 

@@ -37,10 +37,10 @@ def law_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def common(tmp_path_factory):
+def common(tmp_path_factory, law_dir):
     so = tmp_path_factory.mktemp("common") / "libcommon.so"
-    c = FIRMWARE_DIR / "common"
-    subprocess.run([*CC, str(c / "cobs.c"), str(c / "crc16.c"), "-o", str(so)], check=True)
+    c = FIRMWARE_DIR / "common"   # crc16.c uses the generated CRC of uprise_proto.h
+    subprocess.run([*CC, f"-I{law_dir}", str(c / "cobs.c"), str(c / "crc16.c"), "-o", str(so)], check=True)
     lib = ctypes.CDLL(str(so))
     lib.cobs_encode.restype = ctypes.c_size_t
     lib.cobs_encode.argtypes = [ctypes.c_char_p, ctypes.c_size_t, ctypes.c_char_p, ctypes.c_size_t]

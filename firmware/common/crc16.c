@@ -1,19 +1,11 @@
 #include "crc16.h"
+#include "uprise_proto.h"
 
-/* Bitwise, no table: 64-byte packets at most, and 512 B of table would be a quarter of the
- * F100's spare flash budget for no measurable gain at these rates. */
+/* One CRC-16/CCITT in the firmware: the generated one of uprise_proto.h (nibble table, two
+ * lookups a byte), which the E2E checks use too. The bitwise loop this replaced cost ~85
+ * cycles a byte: 23 % of an F100 serial step, which then took 1.15 ms of its 1 ms period
+ * (python3 -m hil.bench_emu --boards f100 --links serial --functions 8). */
 uint16_t crc16_ccitt_false(const uint8_t *data, size_t len)
 {
-    uint16_t crc = 0xFFFFu;
-    for (size_t i = 0u; i < len; i++) {
-        crc = (uint16_t)(crc ^ (uint16_t)((uint16_t)data[i] << 8));
-        for (unsigned b = 0u; b < 8u; b++) {
-            if ((crc & 0x8000u) != 0u) {
-                crc = (uint16_t)((uint16_t)(crc << 1) ^ 0x1021u);
-            } else {
-                crc = (uint16_t)(crc << 1);
-            }
-        }
-    }
-    return crc;
+    return uprise_crc16_ccitt(0xFFFFu, data, (unsigned)len);
 }
