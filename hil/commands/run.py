@@ -66,8 +66,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="with --realtime: SCHED_FIFO priority of the loop and of a started device (0: none; "
                         "refused without CAP_SYS_NICE: a warning, the run goes on)")
     p.add_argument("--rt-kworkers", action="store_true",
-                   help="raise the kernel's workqueue threads (which carry every pty byte) to SCHED_FIFO 40 for "
-                        "the run, below the loop and the device; restored afterwards (needs CAP_SYS_NICE; "
+                   help="raise the kernel's workqueue threads (which carry every pty byte) to SCHED_FIFO 60 for "
+                        "the run, above the loop and the device; restored afterwards (needs CAP_SYS_NICE; "
                         "docs/hil.md, 'Real time over a pty')")
     p.add_argument("--steps", type=int, help="run only the first N steps")
     p.add_argument("--json", metavar="FILE", help="write the report as JSON")

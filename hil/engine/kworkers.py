@@ -6,9 +6,10 @@ per CPU), at SCHED_OTHER. The loop and the host DUT can be SCHED_FIFO, yet each 
 each reply still waits for a time-shared kworker: on a busy machine that is where the
 late replies of a pty real-time run come from (docs/hil.md, "Real time over a pty").
 This is the usual real-time rig set-up (PREEMPT_RT users raise irq threads the same way):
-for the run, the kworkers get a FIFO priority *below* the loop's and the device's (both
-block while they wait for the kworker, so there is no inversion) and above every ordinary
-process; afterwards each one we changed gets its old policy back.
+for the run, the kworkers get a FIFO priority above the loop's and the device's (their work
+is a few microseconds a byte batch; at 40, below the loop, a kworker woken on the loop's CPU
+waited out the loop's final spin and the idle-machine figures got worse: docs/hil.md) and
+above every ordinary process; afterwards each one we changed gets its old policy back.
 
 Opt-in (``hil run --realtime --rt-kworkers``, ``python3 -m hil.bench_rt --kworkers``):
 it changes threads that are not ours, and needs CAP_SYS_NICE. Kworkers the kernel creates
@@ -22,7 +23,7 @@ import sys
 from pathlib import Path
 
 KWORKER = re.compile(r"^kworker/(u\d+|\d+):")   # unbound and per-CPU workers (not the rescuers "R-")
-DEFAULT_PRIORITY = 40
+DEFAULT_PRIORITY = 60
 
 
 def _kworkers(proc: Path = Path("/proc")) -> list[int]:
