@@ -46,6 +46,16 @@ BOARDS: dict[str, Board] = {
                   "STM32F100 Cortex-M3 24 MHz, USART1 only (no CAN on the value line)"),
 }
 
+def uart_baud() -> int:
+    """The STM32 images' USART1 baud rate (UART_BAUD in firmware/stm32/board.h, its one source)."""
+    import re
+
+    m = re.search(r"#define\s+UART_BAUD\s+(\d+)u", (FIRMWARE_DIR / "stm32" / "board.h").read_text())
+    if m is None:
+        raise UserError("firmware/stm32/board.h: no UART_BAUD")
+    return int(m.group(1))
+
+
 # libgcc helpers (64-bit division, soft float) are not in the call graph: allowance for them.
 LIBGCC_STACK_ALLOWANCE = 64
 # Indirect calls: serlink_t.write is the only function pointer, set to usart_write.

@@ -327,6 +327,10 @@ def test_hil_run_cli_reports_cycles_and_stack(board, link, mhz, law_dir, tmp_pat
     assert {"exception_entry", "exception_exit", "flash_ws_non_sequential", "taken_branch_penalty"} <= set(p["cycle_model"])
     assert p["emulator_fast_path"]["on"] and (link != "serial" or p["emulator_fast_path"]["entries"] > 0)
     assert f"emulator ({board}, {mhz} MHz): cycles per step" in r.stdout
+    if link == "serial":   # the line load is the image's USART1 rate, not the pty's nominal one
+        from codegen.firmware import uart_baud
+
+        assert rep["bus"]["kind"] == "serial" and rep["bus"]["baud"] == uart_baud() == 921600
 
 
 @pytest.mark.parametrize("argv,message", [

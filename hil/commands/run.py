@@ -156,7 +156,15 @@ def bus_load(link, codec, cfg, args) -> dict | None:
         per_packet = framing.CRC_LEN + 2             # COBS code byte + 0x00 delimiter, no 254-byte block here
         req_bytes = sum(framing.RECORD_HEADER + len(d) for _, d in req) + per_packet
         rep_bytes = framing.RECORD_HEADER + len(torque[1]) + per_packet
-        rep = busload.step_report("serial", hz, args.bitrate or int(link.ser.baudrate),
+        if args.bitrate:
+            baud = args.bitrate
+        elif args.dut in ("emu", "qemu"):          # the image's USART1, not the pty's nominal 115200
+            from codegen.firmware import uart_baud
+
+            baud = uart_baud()
+        else:
+            baud = int(link.ser.baudrate)
+        rep = busload.step_report("serial", hz, baud,
                                   serial_bytes=req_bytes + rep_bytes)
         rep["pty"] = str(link.url).startswith("/dev/pts/")   # no line: the figure is for a real UART
         return rep
