@@ -54,10 +54,9 @@ def margin(name: str, value) -> float:
     return 1.0 - value / bound
 
 
-def evaluate(overrides: dict) -> dict:
-    """Both scenarios with robust-preview.toml plus overrides {section: {field: value}}; metrics by scenario."""
-    base = load_config(CONFIG_DIR / "robust-preview.toml")
-    cfg = base.replace(**overrides) if overrides else base
+def _both_scenarios(cfg) -> dict:
+    """Metrics of robust-stabilize and robust-terrain run with ``cfg`` (an end of the plant's
+    domain is a result too: {"ended": why})."""
     out = {}
     for kind in ("stabilize", "terrain"):
         sc = load_scenario(f"robust-{kind}", config=cfg)
@@ -66,6 +65,12 @@ def evaluate(overrides: dict) -> dict:
         except PlantLeftDomain as exc:
             out[kind] = {"ended": str(exc)}
     return out
+
+
+def evaluate(overrides: dict) -> dict:
+    """Both scenarios with robust-preview.toml plus overrides {section: {field: value}}; metrics by scenario."""
+    base = load_config(CONFIG_DIR / "robust-preview.toml")
+    return _both_scenarios(base.replace(**overrides) if overrides else base)
 
 
 def scores(res: dict) -> dict:
@@ -121,15 +126,7 @@ ABLATION = [   # (label, config file, overrides on it)
 def _ablate(item):
     label, base, ov = item
     cfg = load_config(CONFIG_DIR / f"{base}.toml")
-    cfg = cfg.replace(**ov) if ov else cfg
-    out = {}
-    for kind in ("stabilize", "terrain"):
-        sc = load_scenario(f"robust-{kind}", config=cfg)
-        try:
-            out[kind] = metrics.compute(simulate(sc), sc)
-        except PlantLeftDomain as exc:
-            out[kind] = {"ended": str(exc)}
-    return label, out
+    return label, _both_scenarios(cfg.replace(**ov) if ov else cfg)
 
 
 def _cell(v, nd=3, unit=""):
