@@ -31,6 +31,7 @@ Q_KEYS = tuple(s.name for s in law_signals.ALL)   # a signal with q = K carries 
 CTYPES = {
     "uint8_t": (1, False, "B"),
     "uint16_t": (2, False, "H"),
+    "int16_t": (2, True, "h"),
     "uint32_t": (4, False, "I"),
     "int32_t": (4, True, "i"),
 }
@@ -44,10 +45,21 @@ class Signal:
     name: str
     offset: int
     ctype: str
-    q: str | None = None
+    q: str | int | None = None        # law Q key (int32 in the law's format) or fixed fraction bits
     unit: str = ""
     comment: str = ""
     enum: str | None = None
+    law: str | None = None            # with an integer q: the law signal this carries (compact profile)
+
+    @property
+    def fixed_q(self) -> int | None:
+        """Fraction bits of a fixed-resolution signal (integer q), else None."""
+        return self.q if isinstance(self.q, int) and not isinstance(self.q, bool) else None
+
+    @property
+    def law_key(self) -> str | None:
+        """The law signal whose Q format this signal is in (q key) or converts to (law)."""
+        return self.law if self.fixed_q is not None else self.q
 
     @property
     def size(self) -> int:
@@ -163,13 +175,19 @@ def load_schema(path: str | Path | None = None) -> Schema:
         used = [None] * mlen
         sigs = []
         for s in m.get("signals", []):
-            unknown = set(s) - {"name", "offset", "ctype", "q", "unit", "comment", "enum"}
+            unknown = set(s) - {"name", "offset", "ctype", "q", "unit", "comment", "enum", "law"}
             if unknown:
                 raise UserError(f"{where}.{s.get('name')}: unknown field(s) {sorted(unknown)}")
             sig = Signal(**s)
             if sig.ctype not in CTYPES:
                 raise UserError(f"{where}.{sig.name}: C type {sig.ctype!r} not one of {sorted(CTYPES)}")
-            if sig.q is not None and (sig.q not in Q_KEYS or sig.ctype != "int32_t"):
+            if sig.fixed_q is not None:
+                if not 0 <= sig.fixed_q <= 31 or sig.law not in Q_KEYS or sig.ctype == "uint8_t":
+                    raise UserError(f"{where}.{sig.name}: an integer q (0..31) needs law = one of {Q_KEYS} "
+                                    f"and a 16- or 32-bit C type")
+            elif sig.law is not None:
+                raise UserError(f"{where}.{sig.name}: law = ... only goes with an integer q")
+            elif sig.q is not None and (sig.q not in Q_KEYS or sig.ctype != "int32_t"):
                 raise UserError(f"{where}.{sig.name}: q must be one of {Q_KEYS} on an int32_t")
             if sig.enum is not None and sig.enum not in enums:
                 raise UserError(f"{where}.{sig.name}: unknown enum {sig.enum!r}")
@@ -232,7 +250,7 @@ def _e2e_of(spec, sigs: list[Signal], where: str) -> tuple[str | None, int]:
 
 def check_qformats(schema: Schema, qformats: Mapping[str, int]) -> dict[str, int]:
     """Validate the designer's Q formats against the schema (fraction bits 0..31 per key)."""
-    needed = {s.q for m in schema.messages for s in m.signals if s.q}
+    needed = {s.law_key for m in schema.messages for s in m.signals if s.law_key}
     missing = sorted(needed - set(qformats))
     if missing:
         raise UserError(f"qformats: missing fraction bits for {', '.join(missing)}")
@@ -260,8 +278,8 @@ def describe_signal(sig: Signal, qformats: Mapping[str, int], schema: Schema) ->
     """One-line scaling/range text (cantools style) used in the header and docs."""
     last = sig.offset + sig.size - 1
     where = f"bytes {sig.offset}-{last}" if last != sig.offset else f"byte {sig.offset}"
-    if sig.q:
-        q = qformats[sig.q]
+    if sig.q is not None:
+        q = sig.fixed_q if sig.fixed_q is not None else qformats[sig.q]
         lsb = 2.0 ** -q
         return (f"{where}, {sig.ctype} LE, Q{q}: phys = raw * 2^-{q} [{sig.unit}], "
                 f"range [{_fmt(sig.raw_min * lsb)}, {_fmt(sig.raw_max * lsb)}] {sig.unit}, "
@@ -300,6 +318,7 @@ def render_c_header_text(schema: Schema, qformats: Mapping[str, int]) -> str:
         sigs = [{
             "name": s.name, "offset": s.offset, "ctype": s.ctype, "size": s.size,
             "signed": s.signed, "doc": describe_signal(s, q, schema), "comment": s.comment,
+            "fixed_q": s.fixed_q, "law": s.law,
         } for s in m.signals]
         reserved = [b for a, e in m.reserved for b in range(a, e)]
         msgs.append({"id": m.id, "name": m.name, "lname": m.lname, "sender": m.sender,
@@ -310,7 +329,19 @@ def render_c_header_text(schema: Schema, qformats: Mapping[str, int]) -> str:
         schema=schema, messages=msgs, enums=schema.enums, qformats=q, e2e=schema.e2e,
         crc8_nibble=[f"0x{v:02X}u" for v in crc_nibble_table(0x1D, 8)],
         crc16_nibble=[f"0x{v:04X}u" for v in crc_nibble_table(0x1021, 16)],
-        q_keys=[k for k in Q_KEYS if k in q], hash=schema_hash(schema, q))
+        q_keys=[k for k in Q_KEYS if k in q], hash=schema_hash(schema, q),
+        compact_problem=compact_problem(schema, q), lawflags=law_signals.FLAG)
+
+
+def compact_problem(schema: Schema, qformats: Mapping[str, int]) -> str:
+    """Why the compact profile cannot run with these law formats ("" when it can): every
+    fixed-resolution signal must convert to its law format by an exact left shift."""
+    for m in schema.messages:
+        for s in m.signals:
+            if s.fixed_q is not None and qformats[s.law] < s.fixed_q:
+                return (f"{m.name}.{s.name} has Q{s.fixed_q}, finer than the law's Q{qformats[s.law]} "
+                        f"for {s.law}")
+    return ""
 
 
 def render_c_header(schema: Schema, qformats: Mapping[str, int], out_dir: str | Path) -> Path:
@@ -335,9 +366,10 @@ def build_database(schema: Schema, qformats: Mapping[str, int]):
             choices = None
             if s.enum:
                 choices = {v: k for k, v in sorted(schema.enums[s.enum].items(), key=lambda kv: kv[1])}
-            scale = 2.0 ** -q[s.q] if s.q else 1
+            fq = s.fixed_q if s.fixed_q is not None else (q[s.q] if s.q else None)
+            scale = 2.0 ** -fq if fq is not None else 1
             conv = BaseConversion.factory(scale=scale, offset=0, choices=choices)
-            comment = s.comment + ("; " + describe_signal(s, q, schema) if s.q else "")
+            comment = s.comment + ("; " + describe_signal(s, q, schema) if fq is not None else "")
             sigs.append(CSignal(
                 name=s.name, start=8 * s.offset, length=8 * s.size, byte_order="little_endian",
                 is_signed=s.signed, conversion=conv,

@@ -215,7 +215,8 @@ class Codec:
     def physical(self, name_or_id: str | int, raw: Mapping[str, int]) -> dict[str, float | int]:
         """Raw values -> physical (Q signals scaled, the others unchanged)."""
         m = self.message(name_or_id)
-        return {s.name: (self.dequantise(s.q, raw[s.name]) if s.q else raw[s.name]) for s in m.signals}
+        return {s.name: (raw[s.name] * 2.0 ** -s.fixed_q if s.fixed_q is not None
+                         else self.dequantise(s.q, raw[s.name]) if s.q else raw[s.name]) for s in m.signals}
 
     # -- one step -----------------------------------------------------------------
     def request_frames(self, raw_inputs: Mapping[str, int], seq: int, cmd: int = 0,
@@ -258,15 +259,29 @@ class Codec:
             raise UserError(f"incomplete request: missing {missing or ['COMMIT']}")
         return raw, seq, cmd
 
-    def torque_frame(self, ctr: int, tau: int, flags: int = 0, fault: int = 0) -> tuple[int, bytes]:
-        """TORQUE echoing the request's E2E counter ``ctr`` (fake devices)."""
+    def torque_frame(self, ctr: int, tau: int, flags: int = 0, fault: int = 0,
+                     compact: bool = False) -> tuple[int, bytes]:
+        """TORQUE (``compact``: TORQUE_C, tau rounded to its 16 bits) echoing the request's E2E
+        counter ``ctr`` (fake devices)."""
+        if compact:
+            from hil import compact as cp
+
+            tau16 = cp.tau16(tau, self.tau_c_shift)
+            return self.ids["TORQUE_C"], self.pack("TORQUE_C", tau=tau16, status=cp.status_byte(fault, flags, signals.FLAG),
+                                                   counter=ctr % 15)
         return self.ids["TORQUE"], self.pack("TORQUE", flags=flags, fault=fault, tau=tau, counter=ctr % 15)
+
+    @property
+    def tau_c_shift(self) -> int:
+        """TORQUE_C.tau (2^-q) -> the law's Q_tau: a left shift by this."""
+        return self.qformats["tau"] - self.message("TORQUE_C").signal("tau").fixed_q
 
     def decode_reply(self, can_id: int, data: bytes) -> Torque | Status | StatusE2E:
         """A DUT frame -> Torque, Status or StatusE2E; any other id or length, a wrong E2E
         CRC or data ID, and a repeated or out-of-window STATUS counter are a UserError.
         (TORQUE's counter is the request's echo: the caller compares it.)"""
-        kinds = {self.ids["TORQUE"]: Torque, self.ids["STATUS"]: Status, self.ids["STATUS_E2E"]: StatusE2E}
+        kinds = {self.ids["TORQUE"]: Torque, self.ids["TORQUE_C"]: Torque, self.ids["STATUS"]: Status,
+                 self.ids["STATUS_E2E"]: StatusE2E}
         kind = kinds.get(can_id)
         if kind is None:
             raise UserError(f"unexpected frame id 0x{can_id:03x} from the device")
@@ -283,4 +298,9 @@ class Codec:
             if fresh != "ok":
                 raise UserError(f"{m.name}: E2E counter {ctr} {'repeated' if fresh == 'repeated' else 'out of window'}")
         del vals["e2e_crc"], vals["e2e_ctr"]
+        if can_id == self.ids["TORQUE_C"]:    # the law's Q_tau and flags as the fold keeps them
+            from hil import compact as cp
+
+            fault, flags = cp.unfold_status(vals["status"], signals.FLAG)
+            return Torque(ctr=ctr, flags=flags, fault=fault, tau=vals["tau"] << self.tau_c_shift)
         return kind(ctr=ctr, **vals)

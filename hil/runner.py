@@ -47,6 +47,7 @@ class RunOptions:
     rt_priority: int = 50             # real time with the engine: SCHED_FIFO priority (0: none)
     rt_cpu: int | None = None         # real time with the engine: pin the loop to this CPU
     rt_kworkers: bool = False         # raise the kernel's kworkers (pty hand-off) to FIFO for the run
+    profile: str = "full"             # "full" (5 parts + COMMIT, or STATE_FD on CAN FD) | "compact" (SENSE, hil/compact.py)
 
 
 @dataclass
@@ -179,6 +180,21 @@ class Runner:
         ticks = math.ceil(timeout_ms * 1e-3 * self.cfg.rate.control_hz - 1e-9)
         self._timeout_earliest = max(ticks - 1, 0) * self.dt * (1.0 - CLOCK_SLACK)
         self.fd = bool(getattr(link, "fd", False))  # CAN FD link: one STATE_FD frame per step
+        self.compact = self.opt.profile == "compact"
+        if self.opt.profile not in ("full", "compact"):
+            raise UserError(f"unknown profile {self.opt.profile!r}: full or compact")
+        if self.compact and self.fd:
+            raise UserError("--profile compact is a classic CAN profile: not with CAN FD (--fd)")
+        if self.compact:
+            from dataclasses import replace
+
+            from hil.compact import Sender
+
+            self.sender = Sender(self.codec, self.cfg.rate.control_hz, x_origin=scenario.initial[0])
+            # the device rounds its torque to TORQUE_C's LSB: half of it on top of the law's bound
+            half = 2.0 ** -(self.codec.message("TORQUE_C").signal("tau").fixed_q + 1)
+            self.opt = replace(self.opt, tolerance=self.opt.tolerance + half,
+                               tolerance_source=f"{self.opt.tolerance_source} + {half:g} (TORQUE_C rounding)")
         self._bad_before_sync: int | None = None     # serial, Python loop: see _analyse
 
     @property
@@ -197,6 +213,11 @@ class Runner:
             from hil import engine
 
             ep = engine.endpoint(self.link)
+            if self.compact:
+                if self.opt.engine == "on":
+                    raise UserError("--engine on: the compiled engine does not speak the compact profile yet "
+                                    "(the Python loop does)")
+                ep = None
             if ep is None and self.opt.engine == "on":
                 raise UserError(f"--engine on: the link {self.link.spec} has no file descriptor for the "
                                 f"compiled engine (python-can virtual bus, in-process reference or a wrapper)")
@@ -275,14 +296,19 @@ class Runner:
             obs = loop.observe()
             tr.state[k] = loop.state
             tr.phys[k] = obs.law_inputs()
+            seq = (k + 1) & 0xFFFF
             try:
-                raw = codec.quantise_inputs(obs)
+                if self.compact:       # the sensors and set-points; the inputs the device decodes
+                    frames, inputs = self.sender.step(k, obs.x, obs.theta, obs.thetadot, obs.x_d,
+                                                      obs.xdot_d, obs.xddot_d, obs.phi)
+                    tr.raw[k] = inputs
+                else:
+                    raw = codec.quantise_inputs(obs)
+                    tr.raw[k] = [raw[key] for key in LAW_INPUTS]
+                    frames = codec.request_frames(raw, seq, cmd=1 if k == 0 else 0, fd=self.fd)
             except UserError:
                 tr.aborted = f"plant state became non-finite at step {k}"
                 break
-            tr.raw[k] = [raw[key] for key in LAW_INPUTS]
-            seq = (k + 1) & 0xFFFF
-            frames = codec.request_frames(raw, seq, cmd=1 if k == 0 else 0, fd=self.fd)
             sched = time.perf_counter()
             if self.opt.realtime:
                 sched = anchor + k * dt
@@ -412,6 +438,8 @@ class Runner:
             else:
                 exp_tau, exp_flags = self.law.claw.step_batch(raw)
             exp_flags = (exp_flags & 0xFF).astype(np.uint8)
+            if self.compact:           # what TORQUE_C carries: tau rounded to its LSB, flags folded
+                exp_tau, exp_flags = self._compact_expected(exp_tau, exp_flags)
             ran = (fault == 0) | np.isin(fault, self._law_ran_codes)
             exp_flags = np.where(ran, exp_flags, 0)
             exp_tau = np.where(fault == 0, exp_tau, tau_raw)      # faults: tau = 0 checked below
@@ -462,6 +490,19 @@ class Runner:
         if st.aborted:
             self._event(m, "abort", st.aborted)
         st.events.sort(key=lambda e: e["step"])
+
+    def _compact_expected(self, tau, flags):
+        """The cffi law's (tau, flags) as TORQUE_C reports them (hil/compact.py tau16, fold_flags)."""
+        import numpy as np
+
+        sh = self.codec.tau_c_shift
+        t = tau.astype(np.int64)
+        r = np.sign(t) * ((np.abs(t) + (1 << (sh - 1))) >> sh) if sh > 0 else t
+        r = np.clip(r, -32767, 32767) << sh
+        f = signals.FLAG
+        keep = f["SATURATED"] | f["OVERFLOW"] | f["FRESH"]
+        folded = (flags & keep) | np.where((flags & (f["ENVELOPE"] | f["REJECTED"])) != 0, f["ENVELOPE"], 0)
+        return r.astype(tau.dtype), folded.astype(flags.dtype)
 
     def _law_resets(self, tr: Trace, idx, fault, flags):
         """Where the device reset a stateful law: the steps whose TORQUE carries the law's
@@ -628,6 +669,9 @@ class Runner:
             "scenario": self.scenario.name,
             "link": self.link.spec,
             "can_fd": self.fd,
+            "profile": self.opt.profile,
+            "compact": ({"ref_frames": self.sender.ref_frames, "steps": self.sender.steps}
+                        if self.compact else None),
             "mode": "realtime" if self.opt.realtime else "lockstep",
             "engine": tr.engine if tr is not None else None,
             "realtime_setup": self.rt_granted,

@@ -50,7 +50,7 @@ def test_wire_formats_and_schema_keys_are_the_contract():
     cfg = load_config()
     assert set(wire_formats(cfg)) == {s.name for s in signals.ALL}
     assert proto.Q_KEYS == tuple(s.name for s in signals.ALL)
-    used = {sig.q for m in proto.load_schema().messages for sig in m.signals if sig.q}
+    used = {sig.law_key for m in proto.load_schema().messages for sig in m.signals if sig.law_key}
     assert used <= set(proto.Q_KEYS)
     # every bound names a real configuration field
     for s in signals.ALL:

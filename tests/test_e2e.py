@@ -44,6 +44,11 @@ int main(void)
         CASE(TORQUE, torque)
         CASE(STATUS, status)
         CASE(STATUS_E2E, status_e2e)
+        CASE(SENSE, sense)
+        CASE(REF_TRAJ, ref_traj)
+        CASE(REF_SLOPE, ref_slope)
+        CASE(CONTROL, control)
+        CASE(TORQUE_C, torque_c)
         for (unsigned i = 0; i < n; i++) {
             printf("%02x", d[i]);
         }

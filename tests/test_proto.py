@@ -44,16 +44,21 @@ def test_schema_matches_interfaces_table(schema):
     ids = {m.name: m.id for m in schema.messages}
     assert ids == {"STATE_X": 0x120, "STATE_TH": 0x121, "REF_X": 0x122, "REF_A": 0x123,
                    "COMMIT": 0x124, "STATE_FD": 0x128, "TORQUE": 0x130, "STATUS": 0x131,
-                   "STATUS_E2E": 0x132}
-    assert {m.name for m in schema.messages if m.fd or m.length != 8} == {"STATE_FD"}
-    qsig = {s.name for m in schema.messages for s in m.signals if s.q}
+                   "STATUS_E2E": 0x132,
+                   "SENSE": 0x140, "REF_TRAJ": 0x141, "REF_SLOPE": 0x142, "CONTROL": 0x143, "TORQUE_C": 0x150}
+    assert {m.name for m in schema.messages if m.fd or m.length != 8} == {"STATE_FD", "CONTROL", "TORQUE_C"}
+    qsig = {s.name for m in schema.messages for s in m.signals if isinstance(s.q, str)}
     assert qsig == set(proto.Q_KEYS)
+    # the compact profile carries every law input but x_d (full int32) at a fixed resolution
+    carried = {s.law for m in schema.messages for s in m.signals if s.fixed_q is not None}
+    assert carried == set(proto.Q_KEYS) - {"x_d", "xdot"}
     t = schema.by_name("TORQUE")
     assert [(s.name, s.offset, s.ctype) for s in t.signals] == [
         ("e2e_crc", 0, "uint8_t"), ("e2e_ctr", 1, "uint8_t"), ("flags", 2, "uint8_t"), ("fault", 3, "uint8_t"),
         ("tau", 4, "int32_t")]
     assert {m.name: m.e2e_profile for m in schema.messages if m.e2e_profile} == {
-        "COMMIT": "P11", "STATE_FD": "P05", "TORQUE": "P11", "STATUS": "P11", "STATUS_E2E": "P11"}
+        "COMMIT": "P11", "STATE_FD": "P05", "TORQUE": "P11", "STATUS": "P11", "STATUS_E2E": "P11",
+        "SENSE": "P11", "REF_TRAJ": "P11", "REF_SLOPE": "P11", "CONTROL": "P11", "TORQUE_C": "P11"}
     assert schema.enums["fault"]["HARDFAULT"] == 8
 
 

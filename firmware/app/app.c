@@ -1,6 +1,7 @@
 #include "app.h"
 #include "uprise_law.h"
 #include "uprise_proto.h"
+#include "compact.h"
 
 #define PART_STATE_X  (1u << 0)
 #define PART_STATE_TH (1u << 1)
@@ -44,6 +45,15 @@ typedef struct {
     uint8_t ctr_valid_fd;
     uint8_t last_ctr_commit;
     uint8_t last_ctr_fd;
+    uprise_compact_t cmp;     /* compact profile: odometry and held set-points (compact.h) */
+    uint8_t ctr_valid_sense;  /* compact profile: per-message E2E counter windows */
+    uint8_t ctr_valid_traj;
+    uint8_t ctr_valid_slope;
+    uint8_t ctr_valid_control;
+    uint8_t last_ctr_sense;
+    uint8_t last_ctr_traj;
+    uint8_t last_ctr_slope;
+    uint8_t last_ctr_control;
     uint8_t tx_ctr_status;    /* our own E2E counters */
     uint8_t tx_ctr_status_e2e;
     uint32_t ticks_since_commit;
@@ -136,6 +146,15 @@ void app_init(uint8_t boot_fault)
     g.ctr_valid_fd = 0u;
     g.last_ctr_commit = 0u;
     g.last_ctr_fd = 0u;
+    uprise_compact_reset(&g.cmp, UPRISE_CONTROL_HZ);
+    g.ctr_valid_sense = 0u;
+    g.ctr_valid_traj = 0u;
+    g.ctr_valid_slope = 0u;
+    g.ctr_valid_control = 0u;
+    g.last_ctr_sense = 0u;
+    g.last_ctr_traj = 0u;
+    g.last_ctr_slope = 0u;
+    g.last_ctr_control = 0u;
     g.tx_ctr_status = UPRISE_E2E_P11_COUNTER_MOD - 1u; /* the first one sent is 0 */
     g.tx_ctr_status_e2e = UPRISE_E2E_P11_COUNTER_MOD - 1u;
     g.ticks_since_commit = 0u;
@@ -245,8 +264,9 @@ static int parts_crc_ok(uint16_t parts_crc)
 }
 
 /* group_ok: 0 when the parts fail COMMIT.parts_crc (fault E2E_CRC, no law, tau 0). ctr: the
- * request's E2E counter, echoed in TORQUE. */
-static void run_step(uint16_t seq, uint8_t cmd, uint8_t ctr, int group_ok)
+ * request's E2E counter, echoed in TORQUE. compact: reply TORQUE_C, and the drive gets the
+ * torque rounded as that reply reports it (the harness plays the motor with it). */
+static void run_step(uint16_t seq, uint8_t cmd, uint8_t ctr, int group_ok, int compact)
 {
     uint8_t d[UPRISE_FRAME_LEN];
     uprise_law_out_t out = {0, 0u};
@@ -284,9 +304,17 @@ static void run_step(uint16_t seq, uint8_t cmd, uint8_t ctr, int group_ok)
     if (fault != UPRISE_FAULT_NONE) {
         law_reset();
     }
-    uprise_pack_torque(d, 0u, 0u, flags, fault, g.tau_cmd);
-    uprise_e2e_protect_torque(d, (uint8_t)(ctr % UPRISE_E2E_P11_COUNTER_MOD));
-    transport_send(UPRISE_ID_TORQUE, d, (uint8_t)UPRISE_FRAME_LEN);
+    if (compact != 0) {
+        int16_t tau16 = uprise_compact_tau(g.tau_cmd);
+        g.tau_cmd = (int32_t)tau16 * (int32_t)(1L << UPRISE_SHIFT_TORQUE_C_TAU);
+        uprise_pack_torque_c(d, 0u, 0u, tau16, uprise_compact_status(fault, out.flags & 0xFFu));
+        uprise_e2e_protect_torque_c(d, (uint8_t)(ctr % UPRISE_E2E_P11_COUNTER_MOD));
+        transport_send(UPRISE_ID_TORQUE_C, d, (uint8_t)UPRISE_LEN_TORQUE_C);
+    } else {
+        uprise_pack_torque(d, 0u, 0u, flags, fault, g.tau_cmd);
+        uprise_e2e_protect_torque(d, (uint8_t)(ctr % UPRISE_E2E_P11_COUNTER_MOD));
+        transport_send(UPRISE_ID_TORQUE, d, (uint8_t)UPRISE_FRAME_LEN);
+    }
     status_if_changed();
 }
 
@@ -339,8 +367,132 @@ static void on_state_fd(const uint8_t *data, uint8_t len)
     }
     g.in = in;
     g.parts = PARTS_ALL;
-    run_step(seq, cmd, ctr, 1);
+    run_step(seq, cmd, ctr, 1, 0);
 }
+
+/* Compact profile (docs/protocol.md, "Compact profile"). Each frame carries its own P11
+ * header and is checked before use; each message has its own counter window. */
+#if UPRISE_COMPACT
+static int compact_e2e(int chk, const uint8_t *ctr, uint8_t *last, uint8_t *valid)
+{
+    if (chk != UPRISE_E2E_OK) {
+        reject_e2e(e2e_class(chk));
+        return 0;
+    }
+    if (ctr_fresh(*ctr, last, valid, UPRISE_E2E_P11_COUNTER_MOD, UPRISE_E2E_MAX_DELTA_P11,
+                  (uint8_t)UPRISE_CMD_RUN) == 0) {
+        reject_e2e((uint8_t)UPRISE_FAULT_E2E_COUNTER);
+        return 0;
+    }
+    return 1;
+}
+
+/* CONTROL(RESET) arms the controller: latched faults cleared, every compact counter window
+ * resynchronised, odometry restarted at x = 0 (robot at rest), set-points forgotten. */
+static void on_control(const uint8_t *data)
+{
+    uint8_t crc = 0u;
+    uint8_t hdr = 0u;
+    uint8_t ctr = 0u;
+    uint8_t cmd = 0u;
+    int chk = uprise_e2e_check_control(data, &ctr);
+    if (chk != UPRISE_E2E_OK) {
+        reject_e2e(e2e_class(chk));
+        return;
+    }
+    uprise_unpack_control(data, &crc, &hdr, &cmd);
+    if (cmd != UPRISE_CMD_RESET || ctr >= UPRISE_E2E_P11_COUNTER_MOD) { /* 15 is never sent */
+        app_on_bad_frame();
+        return;
+    }
+    g.last_ctr_control = ctr; /* RESET resynchronises, as COMMIT's does */
+    g.ctr_valid_control = 1u;
+    g.rx_frames++;
+    drop_parts();
+    g.latched = UPRISE_FAULT_NONE;
+    g.transient = UPRISE_FAULT_NONE;
+    g.ctr_valid_sense = 0u;
+    g.ctr_valid_traj = 0u;
+    g.ctr_valid_slope = 0u;
+    g.seq_valid = 0u;
+    g.last_seq = 0u;
+    g.tau_cmd = 0;
+    uprise_compact_reset(&g.cmp, UPRISE_CONTROL_HZ);
+    law_reset();
+    status_if_changed();
+}
+
+static void on_ref_traj(const uint8_t *data)
+{
+    uint8_t crc = 0u;
+    uint8_t hdr = 0u;
+    uint8_t ctr = 0u;
+    int32_t x_d = 0;
+    int16_t xdot_d = 0;
+    if (compact_e2e(uprise_e2e_check_ref_traj(data, &ctr), &ctr, &g.last_ctr_traj, &g.ctr_valid_traj) == 0) {
+        return;
+    }
+    uprise_unpack_ref_traj(data, &crc, &hdr, &x_d, &xdot_d);
+    g.rx_frames++;
+    uprise_compact_traj(&g.cmp, x_d, xdot_d);
+}
+
+static void on_ref_slope(const uint8_t *data)
+{
+    uint8_t crc = 0u;
+    uint8_t hdr = 0u;
+    uint8_t ctr = 0u;
+    int16_t xddot_d = 0;
+    int16_t phi = 0;
+    if (uprise_reserved_zero_ref_slope(data) == 0) {
+        app_on_bad_frame();
+        return;
+    }
+    if (compact_e2e(uprise_e2e_check_ref_slope(data, &ctr), &ctr, &g.last_ctr_slope, &g.ctr_valid_slope) == 0) {
+        return;
+    }
+    uprise_unpack_ref_slope(data, &crc, &hdr, &xddot_d, &phi);
+    g.rx_frames++;
+    uprise_compact_slope(&g.cmp, xddot_d, phi);
+}
+
+/* SENSE: decode the sensors (odometry, velocity, held set-points) and run the step. The
+ * counter's delta is the number of periods since the previous SENSE (1 unless frames were
+ * lost); without a valid set-point the step is INCOMPLETE (tau 0). */
+static void on_sense(const uint8_t *data)
+{
+    uint8_t crc = 0u;
+    uint8_t hdr = 0u;
+    uint8_t ctr = 0u;
+    uint16_t enc = 0u;
+    int16_t theta = 0;
+    int16_t thetadot = 0;
+    uprise_compact_in_t ci;
+    int chk = uprise_e2e_check_sense(data, &ctr);
+    uint8_t had = g.ctr_valid_sense;
+    uint8_t prev = g.last_ctr_sense;
+    if (compact_e2e(chk, &ctr, &g.last_ctr_sense, &g.ctr_valid_sense) == 0) {
+        return;
+    }
+    unsigned d = (had != 0u) ? uprise_e2e_delta(ctr, prev, UPRISE_E2E_P11_COUNTER_MOD) : 1u;
+    uprise_unpack_sense(data, &crc, &hdr, &enc, &theta, &thetadot);
+    if (g.parts != 0u) {
+        app_on_bad_frame(); /* classic parts pending: they can never complete a step now */
+    }
+    g.rx_frames++;
+    int ok = uprise_compact_sense(&g.cmp, (uint32_t)d, enc, theta, thetadot, &ci);
+    g.in.x = ci.x;
+    g.in.xdot = ci.xdot;
+    g.in.theta = ci.theta;
+    g.in.thetadot = ci.thetadot;
+    g.in.x_d = ci.x_d;
+    g.in.xdot_d = ci.xdot_d;
+    g.in.xddot_d = ci.xddot_d;
+    g.in.phi = ci.phi;
+    g.parts = (ok != 0) ? PARTS_ALL : 0u;
+    run_step((uint16_t)(g.last_seq + d), (uint8_t)UPRISE_CMD_RUN, ctr, 1, 1);
+}
+#endif
 
 void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
 {
@@ -348,6 +500,16 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
         on_state_fd(data, len);
         return;
     }
+#if UPRISE_COMPACT
+    if (id == UPRISE_ID_CONTROL) {
+        if (len != UPRISE_LEN_CONTROL) {
+            app_on_bad_frame();
+            return;
+        }
+        on_control(data);
+        return;
+    }
+#endif
     if (len != UPRISE_FRAME_LEN) {
         app_on_bad_frame();
         return;
@@ -396,9 +558,20 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
             reject_seq();
             return;
         }
-        run_step(seq, cmd, ctr, (g.parts == PARTS_ALL) ? parts_crc_ok(parts_crc) : 1);
+        run_step(seq, cmd, ctr, (g.parts == PARTS_ALL) ? parts_crc_ok(parts_crc) : 1, 0);
         return;
     }
+#if UPRISE_COMPACT
+    case UPRISE_ID_SENSE:
+        on_sense(data);
+        return;
+    case UPRISE_ID_REF_TRAJ:
+        on_ref_traj(data);
+        return;
+    case UPRISE_ID_REF_SLOPE:
+        on_ref_slope(data);
+        return;
+#endif
     default:
         app_on_bad_frame();
         return;

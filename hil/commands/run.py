@@ -46,6 +46,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fd", action="store_true",
                    help="CAN FD on a CAN link: one 48-byte STATE_FD frame per step (same as a ',fd' link suffix); "
                         "--dut host starts the host port with --fd")
+    p.add_argument("--profile", choices=("auto", "full", "compact"), default="auto",
+                   help="what one step sends: compact = SENSE + TORQUE_C (the bus-budgeted classic CAN profile: "
+                        "48 %% of 500 kbit/s), full = the law's inputs at full precision (5 frames + COMMIT, or "
+                        "STATE_FD with --fd); auto: compact on a classic CAN link without --inject, else full "
+                        "(docs/protocol.md)")
     p.add_argument("--law", metavar="DIR", help="generated law folder (manifest.json: Q formats, error bound; cffi build)")
     p.add_argument("--cffi", choices=("auto", "on", "off"), default="auto",
                    help="bit-exact check against the cffi build of the law (auto: when --law is given and it builds)")
@@ -136,22 +141,46 @@ def open_dut(args, codec, controller):
             yield link
 
 
-def bus_load(link, codec, cfg, args) -> dict | None:
+def choose_profile(args, link) -> str:
+    """--profile auto: the compact profile on a classic CAN link (what a real bus can carry),
+    the full-precision one elsewhere and with --inject (whose faults act on its frames)."""
+    from hil.links.can_link import CanLink
+
+    if args.profile != "auto":
+        if args.profile == "compact" and getattr(link, "fd", False):
+            raise UserError("--profile compact is a classic CAN profile: drop --fd (CAN FD sends STATE_FD)")
+        if args.profile == "compact" and args.inject_plan is not None:
+            raise UserError("--inject acts on the full-precision profile's frames: use --profile full")
+        return args.profile
+    if isinstance(link, CanLink) and not getattr(link, "fd", False) and args.inject_plan is None:
+        return "compact"
+    return "full"
+
+
+def bus_load(link, codec, cfg, args, profile: str = "full") -> dict | None:
     """Bits per step of the request and reply frames on this link, and the load they make at
-    the control rate (hil/busload.py); None for the in-process reference."""
+    the control rate (hil/busload.py); None for the in-process reference. Compact profile:
+    one SENSE and one TORQUE_C per step (the REF frames, sent on change, are counted after
+    the run)."""
     from hil import busload, framing
     from hil.links.can_link import CanLink
     from hil.links.serial_link import SerialLink
 
     raw = dict.fromkeys(codec.qformats, 0)
     fd = bool(getattr(link, "fd", False))
-    req = codec.request_frames({k: 0 for k in raw}, 1, fd=fd)
-    torque = codec.torque_frame(1, 0)
+    if profile == "compact":
+        req = [(codec.ids["SENSE"], bytes(codec.message("SENSE").length))]
+        torque = (codec.ids["TORQUE_C"], bytes(codec.message("TORQUE_C").length))
+    else:
+        req = codec.request_frames({k: 0 for k in raw}, 1, fd=fd)
+        torque = codec.torque_frame(1, 0)
     hz = cfg.rate.control_hz
     if isinstance(link, CanLink):
-        return busload.step_report("can", hz, args.bitrate or 500000,
-                                   (args.data_bitrate or 2000000) if fd else None,
-                                   request=[(len(d), len(d) > 8) for _, d in req], reply=[(len(torque[1]), False)])
+        rep = busload.step_report("can", hz, args.bitrate or 500000,
+                                  (args.data_bitrate or 2000000) if fd else None,
+                                  request=[(len(d), len(d) > 8) for _, d in req], reply=[(len(torque[1]), False)])
+        rep["profile"] = profile
+        return rep
     if isinstance(link, SerialLink):
         per_packet = framing.CRC_LEN + 2             # COBS code byte + 0x00 delimiter, no 254-byte block here
         req_bytes = sum(framing.RECORD_HEADER + len(d) for _, d in req) + per_packet
@@ -167,8 +196,34 @@ def bus_load(link, codec, cfg, args) -> dict | None:
         rep = busload.step_report("serial", hz, baud,
                                   serial_bytes=req_bytes + rep_bytes)
         rep["pty"] = str(link.url).startswith("/dev/pts/")   # no line: the figure is for a real UART
+        rep["profile"] = profile
         return rep
     return None
+
+
+def add_event_traffic(bus: dict, rep: dict, codec, hz: float) -> None:
+    """After a compact run: the REF frames it sent, per step and as load on top of SENSE + TORQUE_C."""
+    from hil import busload
+
+    c = rep.get("compact")
+    if not c or bus.get("kind") != "can" or not c["steps"]:
+        return
+    per_step = c["ref_frames"] / c["steps"]
+    nom, worst = busload.classic_bits(codec.message("REF_TRAJ").length)
+    bus["ref_frames"] = c["ref_frames"]
+    bus["ref_frames_per_step"] = round(per_step, 5)
+    bus["load_with_ref_pct"] = round(bus["load_pct"] + 100 * per_step * nom * hz / bus["bitrate"], 2)
+    bus["load_worst_with_ref_pct"] = round(bus["load_worst_pct"] + 100 * per_step * worst * hz / bus["bitrate"], 2)
+
+
+def refuse_overload(bus: dict | None) -> None:
+    """A configuration a real bus or line could not carry is refused before the run."""
+    if bus and bus["load_worst_pct"] > 100 and not bus.get("pty"):
+        hint = ("--profile compact or a higher --bitrate" if bus["kind"] == "can" and bus.get("profile") != "compact"
+                else "a higher --bitrate")
+        raise UserError(f"the {bus.get('profile', 'full')} profile needs {bus['load_worst_pct']:.1f} % of the "
+                        f"{'bus' if bus['kind'] != 'serial' else 'line'} worst case ({_bus_text(bus)}); "
+                        f"use {hint} (docs/protocol.md, \"Bus load\")")
 
 
 def _bus_text(bus: dict) -> str:
@@ -177,9 +232,13 @@ def _bus_text(bus: dict) -> str:
                 f"{bus['load_pct']:.1f} % of the line" + (" (a pty has no line: this is for a real UART)"
                                                          if bus.get("pty") else ""))
     rate = f"{bus['bitrate'] / 1e3:g} kbit/s" + (f" / {bus['data_bitrate'] / 1e6:g} Mbit/s data" if bus["data_bitrate"] else "")
-    return (f"{bus['frames_per_step']} frames per step ({'+'.join(map(str, bus['frame_bytes']))} bytes), "
+    text = (f"{bus['frames_per_step']} frames per step ({'+'.join(map(str, bus['frame_bytes']))} bytes), "
             f"{bus['bits_per_step_nominal']} bits nominal / {bus['bits_per_step_worst']} worst-case stuffed: "
             f"{bus['load_pct']:.1f} % / {bus['load_worst_pct']:.1f} % of {rate}")
+    if "ref_frames" in bus:
+        text += (f"; plus {bus['ref_frames']} REF frames ({bus['ref_frames_per_step']:.4f} per step): "
+                 f"{bus['load_with_ref_pct']:.1f} % / {bus['load_worst_with_ref_pct']:.1f} % on average")
+    return text
 
 
 def _cpus() -> tuple[int | None, int | None]:
@@ -303,16 +362,17 @@ def _run(args, scenario) -> int:
                       cffi_reason=reason, progress=args.progress,
                       engine=args.engine, rt_priority=args.rt_priority, rt_cpu=_cpus()[1],
                       rt_kworkers=args.rt_kworkers)
+    from dataclasses import replace
     if args.law is None and args.dut != "reference":
         print(f"hil run: no --law given: Q formats from {law.source}; the device must use the same",
               file=sys.stderr)
     codec = Codec(law.qformats)
     controller = make_controller(scenario.config, "tss")
     with open_dut(args, codec, controller) as link:
-        bus = bus_load(link, codec, scenario.config, args)
-        if bus and bus["load_worst_pct"] > 100 and not bus.get("pty"):
-            print(f"hil run: warning: {_bus_text(bus)}: more than the bus can carry at this rate; a real "
-                  f"bus needs a higher bit rate or a smaller profile (docs/protocol.md)", file=sys.stderr)
+        profile = choose_profile(args, link)
+        opts = replace(opts, profile=profile)
+        bus = bus_load(link, codec, scenario.config, args, profile)
+        refuse_overload(bus)
         if args.inject_plan is not None:
             link = _injecting(args, link, codec, law, scenario)
             from hil.inject import make_runner
@@ -324,6 +384,8 @@ def _run(args, scenario) -> int:
         if callable(getattr(link, "dut_profile", None)):
             rep["device_profile"] = link.dut_profile()     # --dut emu: cycles, stack
         rep["dut"] = args.dut
+        if bus:
+            add_event_traffic(bus, rep, codec, scenario.config.rate.control_hz)
         rep["bus"] = bus
     # the report first: a reader that stops after the first line (| head) still gets the file
     if args.json:

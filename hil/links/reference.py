@@ -15,16 +15,16 @@ from host.signals import FLAG
 from . import Frame, Link
 
 
-def reference_reply(codec: Codec, controller, raw_inputs: dict, seq: int) -> Frame:
-    """``seq``: the request's E2E counter, echoed."""
-    """TORQUE for one step: float law on the dequantised inputs, quantised, flags 0/SATURATED."""
+def reference_reply(codec: Codec, controller, raw_inputs: dict, seq: int, compact: bool = False) -> Frame:
+    """TORQUE (``compact``: TORQUE_C) for one step: float law on the dequantised inputs,
+    quantised, flags 0/SATURATED. ``seq``: the request's E2E counter, echoed."""
     phys = codec.dequantise_inputs(raw_inputs)
     tau = float(controller.torque(*(phys[k] for k in LAW_INPUTS)))
     limit = controller.cfg.limits.torque
     flags = FLAG["SATURATED"] if abs(tau) >= limit else 0
     if not math.isfinite(tau):
-        return codec.torque_frame(seq, 0, flags=FLAG["REJECTED"], fault=codec.fault("ENVELOPE"))
-    return codec.torque_frame(seq, codec.quantise("tau", tau), flags=flags)
+        return codec.torque_frame(seq, 0, flags=FLAG["REJECTED"], fault=codec.fault("ENVELOPE"), compact=compact)
+    return codec.torque_frame(seq, codec.quantise("tau", tau), flags=flags, compact=compact)
 
 
 class ReferenceLink(Link):
@@ -37,12 +37,47 @@ class ReferenceLink(Link):
         self.codec, self.controller = codec, controller
         self._parts: dict[int, dict] = {}
         self._out: collections.deque[Frame] = collections.deque()
+        self._compact = None                 # hil.compact.Decoder once a CONTROL arrived
+        self._sense_ctr: int | None = None
+
+    def _on_compact(self, can_id: int, data: bytes) -> None:
+        """The compact profile as the firmware decodes it (hil/compact.py mirrors compact.h)."""
+        from hil import compact
+
+        ids, c = self.codec.ids, self.codec
+        if e2e_check(c.message(can_id), data) != "ok":
+            return
+        vals = c.unpack(can_id, data)
+        if can_id == ids["CONTROL"]:
+            self._compact = compact.Decoder(dict(c.qformats), compact.shifts_of(c.schema, c.qformats),
+                                            self.controller.cfg.rate.control_hz)
+            self._sense_ctr = None
+            return
+        if self._compact is None:
+            return
+        if can_id == ids["REF_TRAJ"]:
+            self._compact.traj(vals["x_d"], vals["xdot_d"])
+        elif can_id == ids["REF_SLOPE"]:
+            self._compact.slope(vals["xddot_d"], vals["phi"])
+        else:
+            ctr = e2e_counter(c.message(can_id), data)
+            d = 1 if self._sense_ctr is None else (ctr - self._sense_ctr) % 15 or 1
+            self._sense_ctr = ctr
+            inputs, fresh = self._compact.sense(d, vals["enc"], vals["theta"], vals["thetadot"])
+            if not fresh:
+                self._out.append(c.torque_frame(ctr, 0, fault=c.fault("INCOMPLETE"), compact=True))
+            else:
+                self._out.append(reference_reply(c, self.controller, dict(zip(LAW_INPUTS, inputs)), ctr, compact=True))
 
     def _send(self, frames: list[Frame]) -> None:
         """Parts are held; COMMIT / STATE_FD must pass its E2E check (a failing one is
         ignored, as the firmware does) and is answered echoing its counter."""
         ends = (self.codec.ids["COMMIT"], self.codec.ids["STATE_FD"])
+        compact_ids = {self.codec.ids[n] for n in ("SENSE", "REF_TRAJ", "REF_SLOPE", "CONTROL")}
         for can_id, data in frames:
+            if can_id in compact_ids:
+                self._on_compact(can_id, data)
+                continue
             vals = self.codec.unpack(can_id, data)
             if can_id not in ends:
                 self._parts[can_id] = vals

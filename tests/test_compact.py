@@ -1,0 +1,202 @@
+"""The compact classic profile (docs/protocol.md, "Compact profile").
+
+The device's decoding (firmware/app/compact.h, C) and the harness's copy (hil/compact.py)
+agree bit for bit on random frame sequences (wraps, gaps, saturation, re-anchoring), under
+-fsanitize=undefined,address; the sender's frames fit the bus budget; bad configurations
+are refused in one line.
+"""
+from __future__ import annotations
+
+import random
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from codegen import proto
+from hil import compact
+from hil.codec import Codec
+
+FW_APP = Path(__file__).resolve().parents[1] / "firmware" / "app"
+PAPER_Q = {"x": 20, "xdot": 27, "theta": 29, "thetadot": 26, "x_d": 20, "xdot_d": 27, "xddot_d": 27,
+           "phi": 31, "tau": 26}
+ODD_Q = {"x": 22, "xdot": 24, "theta": 20, "thetadot": 21, "x_d": 23, "xdot_d": 19, "xddot_d": 30,
+         "phi": 16, "tau": 12}
+
+C_MAIN = r"""
+#include <stdio.h>
+#include "uprise_proto.h"
+#include "compact.h"
+/* stdin: "R hz" | "T x_d v16" | "S a16 p16" | "N d enc th16 thd16" | "Q tau" | "F fault flags" */
+int main(void)
+{
+    uprise_compact_t c;
+    char op[4];
+    uprise_compact_reset(&c, 1000u);
+    while (scanf("%3s", op) == 1) {
+        long a = 0, b = 0, e = 0, f = 0;
+        if (op[0] == 'R' && scanf("%ld", &a) == 1) {
+            uprise_compact_reset(&c, (uint32_t)a);
+        } else if (op[0] == 'T' && scanf("%ld %ld", &a, &b) == 2) {
+            uprise_compact_traj(&c, (int32_t)a, (int16_t)b);
+        } else if (op[0] == 'S' && scanf("%ld %ld", &a, &b) == 2) {
+            uprise_compact_slope(&c, (int16_t)a, (int16_t)b);
+        } else if (op[0] == 'N' && scanf("%ld %ld %ld %ld", &a, &b, &e, &f) == 4) {
+            uprise_compact_in_t in;
+            int ok = uprise_compact_sense(&c, (uint32_t)a, (uint16_t)b, (int16_t)e, (int16_t)f, &in);
+            printf("%ld %ld %ld %ld %ld %ld %ld %ld %d\n", (long)in.x, (long)in.xdot, (long)in.theta,
+                   (long)in.thetadot, (long)in.x_d, (long)in.xdot_d, (long)in.xddot_d, (long)in.phi, ok);
+        } else if (op[0] == 'Q' && scanf("%ld", &a) == 1) {
+            printf("%d\n", (int)uprise_compact_tau((int32_t)a));
+        } else if (op[0] == 'F' && scanf("%ld %ld", &a, &b) == 2) {
+            printf("%u\n", (unsigned)uprise_compact_status((uint8_t)a, (uint32_t)b));
+        } else {
+            return 2;
+        }
+    }
+    return 0;
+}
+"""
+
+
+def _build(tmp_path: Path, q: dict) -> Path:
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        pytest.fail("no C compiler")
+    proto.render_c_header(proto.load_schema(), q, tmp_path)
+    (tmp_path / "t.c").write_text(C_MAIN)
+    exe = tmp_path / "t"
+    subprocess.run([cc, "-std=c99", "-Wall", "-Wextra", "-Werror", "-Wconversion", "-Wshadow",
+                    "-fsanitize=undefined,address", "-fno-sanitize-recover=all",
+                    "-I", str(tmp_path), "-I", str(FW_APP), str(tmp_path / "t.c"), "-o", str(exe)], check=True)
+    return exe
+
+
+def _script(rng: random.Random, n: int) -> list[tuple]:
+    """A random life of the decoder: resets, REFs, SENSEs with wraps, gaps and extremes."""
+    ops: list[tuple] = [("R", rng.choice([1000, 500, 2000, 1000]))]
+    enc = rng.randrange(65536)
+    for _ in range(n):
+        r = rng.random()
+        if r < 0.01:
+            ops.append(("R", rng.choice([1000, 250, 4000])))
+        elif r < 0.06:
+            x = rng.choice([rng.randrange(-2**31 + 1, 2**31), rng.randrange(-2**24, 2**24), 2**31 - 1, -2**31 + 1])
+            ops.append(("T", x, rng.randrange(-32768, 32768)))
+        elif r < 0.10:
+            ops.append(("S", rng.randrange(-32768, 32768), rng.randrange(-32768, 32768)))
+        else:
+            d = 1 if rng.random() < 0.85 else rng.randrange(1, 8)
+            step = rng.choice([rng.randrange(-3000, 3000), rng.randrange(-32768, 32768), 0])
+            enc = (enc + step) & 0xFFFF
+            ext = [-32768, 32767, 0]
+            ops.append(("N", d, enc, rng.choice([rng.randrange(-32768, 32768)] * 3 + ext),
+                        rng.choice([rng.randrange(-32768, 32768)] * 3 + ext)))
+    return ops
+
+
+def _python(ops, q, shifts) -> list[str]:
+    dec = compact.Decoder(dict(q), shifts, 1000)
+    out = []
+    for op in ops:
+        if op[0] == "R":
+            dec.hz = op[1]
+            dec.reset()
+        elif op[0] == "T":
+            dec.traj(op[1], op[2])
+        elif op[0] == "S":
+            dec.slope(op[1], op[2])
+        else:
+            inputs, ok = dec.sense(*op[1:])
+            out.append(" ".join(map(str, inputs)) + f" {int(ok)}")
+    return out
+
+
+@pytest.mark.parametrize("q", [PAPER_Q, ODD_Q], ids=["paper", "odd"])
+def test_decoder_c_equals_python(tmp_path, q):
+    """20,000 random operations per Q set: the C and Python decoders give the same inputs."""
+    exe = _build(tmp_path, q)
+    shifts = compact.shifts_of(proto.load_schema(), q)
+    rng = random.Random(5)
+    ops = _script(rng, 20000)
+    text = "\n".join(" ".join(map(str, op)) for op in ops) + "\n"
+    res = subprocess.run([str(exe)], input=text, capture_output=True, text=True, check=True)
+    got = res.stdout.splitlines()
+    want = _python(ops, q, shifts)
+    assert len(got) == len(want) > 15000
+    bad = [i for i, (a, b) in enumerate(zip(got, want)) if a != b]
+    assert not bad, f"{len(bad)} differ, first: C {got[bad[0]]} / Python {want[bad[0]]}"
+
+
+def test_torque_rounding_and_status_fold(tmp_path):
+    from host.signals import FLAG
+
+    exe = _build(tmp_path, PAPER_Q)
+    rng = random.Random(3)
+    taus = [rng.randrange(-2**31 + 1, 2**31) for _ in range(3000)] + [0, 16384, -16384, 16383, 32768 * 2**15 - 1,
+                                                                       2**31 - 1, -2**31 + 1, 49151, -49152]
+    flags = [(rng.randrange(16), rng.randrange(32)) for _ in range(500)]
+    text = "".join(f"Q {t}\n" for t in taus) + "".join(f"F {a} {b}\n" for a, b in flags)
+    out = subprocess.run([str(exe)], input=text, capture_output=True, text=True, check=True).stdout.split()
+    sh = compact.shifts_of(proto.load_schema(), PAPER_Q)[("TORQUE_C", "tau")]
+    assert out[:len(taus)] == [str(compact.tau16(t, sh)) for t in taus]
+    assert out[len(taus):] == [str(compact.status_byte(a, b, FLAG)) for a, b in flags]
+    for a, b in flags:   # the harness reads back what the fold keeps
+        assert compact.unfold_status(compact.status_byte(a, b, FLAG), FLAG) == (a, compact.fold_flags(b, FLAG))
+    assert compact.tau16(16384, 15) == 1 and compact.tau16(-16384, 15) == -1 and compact.tau16(16383, 15) == 0
+
+
+def test_velocity_and_reference_are_what_the_docs_say():
+    """Second-order difference after two samples, first-order over a gap, x_d a parabola."""
+    q = PAPER_Q
+    dec = compact.Decoder(dict(q), compact.shifts_of(proto.load_schema(), q), 1000)
+    dec.reset()
+    v_true = 0.5   # m/s, 0.5 mm per period = 524.288 counts
+    xs = [round(v_true * k * 1e-3 * 2**20) for k in range(6)]
+    got = [dec.sense(1, x & 0xFFFF, 0, 0)[0][1] * 2.0 ** -q["xdot"] for x in xs]
+    assert got[0] == 0.0                                    # armed at rest
+    # within the difference of quantised samples: (3 + 4 + 1) half-counts over 2T = 1.9 mm/s
+    assert abs(got[1] - v_true) < 2e-3 and all(abs(g - v_true) < 2e-3 for g in got[2:])
+    inputs, _ = dec.sense(3, (xs[-1] + 3 * 524) & 0xFFFF, 0, 0)   # a gap of 3 periods
+    assert abs(inputs[1] * 2.0 ** -q["xdot"] - 524 / 2**20 * 1e3) < 1e-6        # (x_k - x_j) / 3T
+    dec.traj(0, compact.sat16(round(1.0 * 2**12)))          # x_d = 0, v = 1 m/s
+    dec.slope(compact.sat16(round(2.0 * 2**12)), 0)         # a = 2 m/s^2
+    for n in range(0, 200, 7):
+        dec.n = n
+        x_d, v_d = dec.ref()
+        t = n * 1e-3
+        assert abs(x_d * 2.0 ** -q["x_d"] - (t + t * t)) <= 2.0 ** -q["x_d"]
+        assert abs(v_d * 2.0 ** -q["xdot_d"] - (1 + 2 * t)) <= 2.0 ** -q["xdot_d"]
+
+
+def test_sender_frames_and_bus_budget():
+    """Every step ends with SENSE; REF frames only on change or keepalive; one step's
+    control traffic (SENSE + TORQUE_C) is 240 bits worst case, 48 % of 500 kbit/s."""
+    from hil import busload
+
+    codec = Codec(PAPER_Q)
+    s = compact.Sender(codec, 1000)
+    ids = codec.ids
+    counts = []
+    for k in range(1000):
+        frames, inputs = s.step(k, 0.001 * k, 0.01, 0.0, 0.5 * (k * 1e-3) ** 2, k * 1e-3, 1.0, 0.1)
+        assert frames[-1][0] == ids["SENSE"] and len(frames[-1][1]) == 8
+        counts.append(len(frames))
+        assert len(inputs) == 8
+    assert counts[0] == 4                                   # CONTROL, REF_SLOPE, REF_TRAJ, SENSE
+    assert sum(counts[1:]) / 999 < 1.05                     # a REF now and then
+    sense = codec.message("SENSE").length
+    reply = codec.message("TORQUE_C").length
+    r = busload.step_report("can", 1000, 500000, request=[(sense, False)], reply=[(reply, False)])
+    assert (r["bits_per_step_worst"], r["load_worst_pct"]) == (240, 48.0)
+
+
+def test_compact_refused_when_a_law_format_is_coarser():
+    from host.errors import UserError
+
+    q = dict(PAPER_Q, theta=12)      # the law holds theta at 2^-12: SENSE's 2^-14 does not fit
+    with pytest.raises(UserError, match=r"^--profile compact: SENSE.theta has Q14, finer than the law's Q12"):
+        compact.Sender(Codec(q), 1000)
+    text = proto.render_c_header_text(proto.load_schema(), q)
+    assert "#define UPRISE_COMPACT 0" in text
