@@ -200,3 +200,178 @@ def test_compact_refused_when_a_law_format_is_coarser():
         compact.Sender(Codec(q), 1000)
     text = proto.render_c_header_text(proto.load_schema(), q)
     assert "#define UPRISE_COMPACT 0" in text
+
+
+# -- the firmware (host port over a pty) ------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def law_dir(tmp_path_factory):
+    from codegen.generate import generate
+    from host.config import load_config
+
+    return generate(load_config(), tmp_path_factory.mktemp("law"))
+
+
+@pytest.fixture
+def dut(law_dir):
+    """(send, replies, codec) against the real firmware application (host port on a pty)."""
+    from codegen.manifest import read_manifest
+    from hil.dut_host import launch
+    from hil.links import parse_link
+
+    codec = Codec(dict(read_manifest(law_dir).qformats))
+    with launch(law_dir=law_dir) as spec, parse_link(spec) as link:
+        def replies(until, timeout=2.0):
+            import time
+
+            got, end = [], time.monotonic() + timeout
+            while time.monotonic() < end:
+                f = link.recv(0.05)
+                if f is None:
+                    continue
+                got.append(codec.decode_reply(*f))
+                if until(got[-1]):
+                    return got
+            raise AssertionError(f"no such reply within {timeout} s; got {got[-5:]}")
+        yield link.send_frames, replies, codec
+
+
+def _torque_c(msg):
+    from hil.codec import Torque
+
+    return isinstance(msg, Torque)
+
+
+def _status(fault):
+    from hil.codec import Status
+
+    return lambda m: isinstance(m, Status) and m.fault == fault
+
+
+def _frames(codec, k, sender=None, **phys):
+    s = dict(x=0.0, theta=0.01, thetadot=0.0, x_d=0.0, xdot_d=0.0, xddot_d=0.0, phi=0.1) | phys
+    return sender.step(k, **s)
+
+
+def test_firmware_compact_step_is_the_law_on_the_decoded_inputs(dut, law_dir):
+    """CONTROL + REF + SENSE: TORQUE_C echoes the counter, carries the cffi law's torque on the
+    inputs the harness's decoder computed, rounded to 2^-11 N m; 300 steps of a moving robot."""
+    from codegen.claw import load
+
+    send, replies, codec = dut
+    law = load(str(law_dir))
+    s = compact.Sender(codec, 1000)
+    for k in range(300):
+        frames, inputs = s.step(k, 0.3 * k * 1e-3, 0.02 - 1e-4 * k, 0.1, 0.5 * k * 1e-3, 0.5, 0.0, 0.1745)
+        send(frames)
+        t = replies(_torque_c)[-1]
+        tau, flags = law.step(inputs)
+        assert (t.ctr, t.fault) == (codec.reply_counter(frames), 0)
+        assert t.tau == compact.tau16(tau, codec.tau_c_shift) << codec.tau_c_shift, k
+
+
+def test_firmware_compact_sense_without_setpoints_is_incomplete(dut):
+    """A SENSE before any REF (the device was just armed) gives tau 0 and INCOMPLETE."""
+    send, replies, codec = dut
+    send([(codec.ids["CONTROL"], codec.pack("CONTROL", cmd=1, counter=0))])
+    send([(codec.ids["SENSE"], codec.pack("SENSE", enc=0, theta=100, thetadot=0, counter=0))])
+    t = replies(_torque_c)[-1]
+    assert (t.fault, t.tau) == (codec.fault("INCOMPLETE"), 0)
+
+
+def test_firmware_compact_rejects_bad_sense_and_ref_frames(dut):
+    """Wrong CRC, foreign data ID, a replayed and a far-jumping counter on SENSE: no torque,
+    each class reported; a REF_SLOPE with a non-zero reserved byte and a CONTROL that is not
+    RESET are bad frames; the next fresh SENSE runs normally."""
+    from hil.codec import e2e_protect
+
+    send, replies, codec = dut
+    s = compact.Sender(codec, 1000)
+    frames, _ = s.step(0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.0, 0.1)
+    send(frames)
+    assert replies(_torque_c)[-1].fault == 0
+    sense = codec.message("SENSE")
+
+    def good(ctr):
+        send([(sense.id, codec.pack("SENSE", enc=ctr, theta=50, thetadot=0, counter=ctr))])
+        t = replies(_torque_c)[-1]
+        assert (t.fault, t.ctr) == (0, ctr)
+
+    def rejected(frame, fault):
+        send([(sense.id, frame)])
+        replies(_status(codec.fault(fault)))
+
+    good(1)
+    flipped = bytearray(codec.pack("SENSE", enc=2, theta=50, thetadot=0, counter=2))
+    flipped[3] ^= 0x10
+    rejected(bytes(flipped), "E2E_CRC")
+    good(2)
+    foreign = e2e_protect(codec.message("REF_TRAJ"), codec.pack("SENSE", enc=3, theta=50, thetadot=0, counter=3), 3)
+    rejected(foreign, "E2E_CRC")            # REF_TRAJ's data ID 0x541: the same nibble, another CRC
+    good(3)
+    rejected(codec.pack("SENSE", enc=3, theta=50, thetadot=0, counter=3), "E2E_COUNTER")   # a replay
+    good(4)
+    rejected(codec.pack("SENSE", enc=5, theta=50, thetadot=0, counter=4 + 8), "E2E_COUNTER")  # 8 ahead
+    good(5)
+    e2e = replies(lambda m: type(m).__name__ == "StatusE2E" and m.counter_errors >= 2, 3.0)[-1]
+    assert (e2e.crc_errors, e2e.counter_errors) == (2, 2)
+    bad = bytearray(codec.pack("REF_SLOPE", xddot_d=0, phi=0, counter=1))
+    bad[6] = 1
+    send([(codec.ids["REF_SLOPE"], e2e_protect(codec.message("REF_SLOPE"), bytes(bad), 1))])
+    replies(_status(codec.fault("BAD_FRAME")))
+    good(6)
+    send([(codec.ids["CONTROL"], codec.pack("CONTROL", cmd=0, counter=1))])
+    replies(_status(codec.fault("BAD_FRAME")))
+    good(7)
+
+
+def test_firmware_compact_setpoints_expire(dut):
+    """A set-point anchor older than 250 periods (no REF for 251 SENSEs): INCOMPLETE, tau 0."""
+    send, replies, codec = dut
+    s = compact.Sender(codec, 1000)
+    frames, _ = s.step(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    send(frames)
+    assert replies(_torque_c)[-1].fault == 0
+    faults = []
+    for k in range(1, 252):
+        send([(codec.ids["SENSE"], codec.pack("SENSE", enc=0, theta=0, thetadot=0, counter=k))])
+        faults.append(replies(_torque_c)[-1].fault)
+    assert faults[:250] == [0] * 250 and faults[250] == codec.fault("INCOMPLETE")
+
+
+@pytest.mark.parametrize("scenario,steps", [("paper-stabilize", 3000), ("paper-terrain", 3000),
+                                            ("robust-stabilize", 2000)])
+def test_hil_run_compact_over_pty_is_bit_exact(scenario, steps, tmp_path):
+    """`hil run SC --dut host --profile compact` (a stateful law too): every torque bit-exact."""
+    import json
+
+    from hil.cli import main
+
+    js = tmp_path / "r.json"
+    rc = main(["run", scenario, "--dut", "host", "--link", "serial:pty", "--profile", "compact",
+               "--steps", str(steps), "--json", str(js)])
+    rep = json.loads(js.read_text())
+    assert rc == 0, rep["failures"]
+    assert rep["profile"] == "compact" and rep["cffi_check"]["checked"] == steps
+    assert rep["cffi_check"]["bit_mismatches"] == 0 and rep["compact"]["ref_frames"] >= 2
+
+
+@pytest.mark.parametrize("name", ["paper-stabilize", "paper-terrain"])
+def test_compact_closed_loop_within_1mm_1mrad_of_float(name):
+    """The whole scenario with what the compact profile carries (C law, device decoding,
+    TORQUE_C rounding) against the float loop: within 1 mm / 1 mrad (docs/protocol.md)."""
+    import numpy as np
+
+    from codegen.claw import load
+    from host.scenario import load_scenario
+    from host.sim import simulate
+
+    sc = load_scenario(name)
+    got, s = compact.closed_loop(sc, load(sc.config))
+    ref = simulate(sc)
+    dx = float(np.max(np.abs(got["x"] - ref["x"])))
+    dth = float(np.max(np.abs(got["theta"] - ref["theta"])))
+    print(f"\n{name}: compact loop vs float: max |dx| {dx * 1e3:.3f} mm, max |dtheta| {dth * 1e3:.3f} mrad, "
+          f"{s.ref_frames / s.steps:.4f} REF frames per step")
+    assert dx <= 1e-3 and dth <= 1e-3
+    assert s.ref_frames / s.steps < 0.05          # the REF traffic stays small next to SENSE + TORQUE_C
