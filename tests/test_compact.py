@@ -375,3 +375,57 @@ def test_compact_closed_loop_within_1mm_1mrad_of_float(name):
           f"{s.ref_frames / s.steps:.4f} REF frames per step")
     assert dx <= 1e-3 and dth <= 1e-3
     assert s.ref_frames / s.steps < 0.05          # the REF traffic stays small next to SENSE + TORQUE_C
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--profile", "full"], "the full profile needs 162.0 % of the bus worst case (6 frames per step"),
+    (["--profile", "full", "--bitrate", "250000"], "the full profile needs 324.0 % of the bus"),
+    (["--profile", "compact", "--bitrate", "125000"], "the compact profile needs 192.0 % of the bus"),
+    (["--profile", "compact", "--fd"], "--profile compact is a classic CAN profile: drop --fd"),
+])
+def test_a_profile_the_bus_cannot_carry_is_refused_before_the_run(argv, message, capsys):
+    """Over 100 % worst case at --bitrate (default 500 kbit/s): exit 2, one line naming the load."""
+    from hil.cli import main
+
+    rc = main(["run", "paper-stabilize", "--dut", "board", "--link", "virtual:uprise-refuse", *argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("hil: error: ") and message in err[-1], err
+
+
+@pytest.mark.vcan
+def test_default_classic_run_over_vcan0_is_two_frames_per_step(law_dir, tmp_path):
+    """Acceptance (issue 10): `hil run paper-stabilize --dut host --link socketcan:vcan0` takes
+    the compact profile by default; the candump log has one SENSE and one TORQUE_C per step,
+    the REF and STATUS frames are rare, and the report's bus load is 48 % at 500 kbit/s."""
+    import collections
+    import json
+
+    import can
+
+    from hil.cli import main
+    from hil.links import LinkError, parse_link
+
+    try:
+        parse_link("socketcan:vcan0").close()
+    except (LinkError, OSError) as exc:
+        pytest.skip(f"no vcan0 here ({exc}); run via python3 -m hil.uml -- pytest -m vcan")
+    js, log = tmp_path / "r.json", tmp_path / "run.log"
+    rc = main(["run", "paper-stabilize", "--dut", "host", "--link", "socketcan:vcan0", "--law", str(law_dir),
+               "--log", str(log), "--json", str(js)])
+    rep = json.loads(js.read_text())
+    assert rc == 0, rep["failures"]
+    steps = rep["steps"]
+    assert rep["profile"] == "compact" and steps == 10000 and rep["cffi_check"]["bit_mismatches"] == 0
+    by_id = collections.Counter(m.arbitration_id for m in can.LogReader(str(log)))
+    codec = Codec(PAPER_Q)
+    ids = codec.ids
+    assert by_id[ids["SENSE"]] == steps and by_id[ids["TORQUE_C"]] == steps
+    events = sum(by_id[ids[n]] for n in ("REF_TRAJ", "REF_SLOPE", "CONTROL", "STATUS", "STATUS_E2E"))
+    assert set(by_id) <= {ids[n] for n in ("SENSE", "TORQUE_C", "REF_TRAJ", "REF_SLOPE", "CONTROL", "STATUS",
+                                           "STATUS_E2E")}
+    assert events / steps < 0.05, by_id
+    bus = rep["bus"]
+    assert (bus["frames_per_step"], bus["bits_per_step_worst"], bus["load_worst_pct"]) == (2, 240, 48.0)
+    assert bus["load_worst_with_ref_pct"] <= 50.0
+    print(f"\nvcan0 candump: {dict(by_id)}; {sum(by_id.values()) / steps:.4f} frames per step in all; "
+          f"bus {bus['load_worst_pct']} % worst, {bus['load_worst_with_ref_pct']} % with the REF frames")

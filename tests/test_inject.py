@@ -199,8 +199,9 @@ def test_inject_over_vcan0(tmp_path, law_dir, link, spec):
     if not _has_vcan0():
         pytest.skip("no vcan0 here: run inside `python3 -m hil.uml -- pytest -m vcan` (./run test does)")
     js = tmp_path / "r.json"
+    # --inject runs the full-precision profile: 162 % of 500 kbit/s, so a 1 Mbit/s bus (81 %)
     r, rep = hil_run("paper-stabilize", "--dut", "host", "--link", link, "--law", str(law_dir), "--steps", "2000",
-                     "--inject", spec, json_path=js)
+                     "--bitrate", "1000000", "--inject", spec, json_path=js)
     assert r.returncode == 0, r.stdout + r.stderr
     inj = rep["injection"]
     assert inj["unexplained_total"] == 0 and inj["injected_total"] >= 10
