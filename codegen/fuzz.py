@@ -139,7 +139,7 @@ def seed(target: str, corpus: Path) -> int:
             ops += b"\xc0"                    # one tick
         for _, _, fd in steps[:2]:
             ops += bytes([5]) + fd[0][1] + b"\xd3"   # STATE_FD, 20 ticks
-        seeds = [bytes(ops), bytes(ops[: len(ops) // 2]) + b"\xff\xff" + bytes(ops)]
+        seeds = [bytes(ops), bytes(ops[: len(ops) // 2]) + b"\xff\xff" + bytes(ops), _compact_ops(codec)]
     elif target == "canframe":
         rec = bytearray()
         for _, frames, _ in steps:
@@ -161,6 +161,23 @@ def seed(target: str, corpus: Path) -> int:
         for p in sorted(regress.iterdir()):
             shutil.copy(p, corpus / f"regression-{p.name}")
     return len(seeds)
+
+
+def _compact_ops(codec) -> bytes:
+    """The app target's op stream of a compact run (hil/compact.py Sender): op 6, then the
+    message selector (0 SENSE, 1 REF_TRAJ, 2 REF_SLOPE, 3 CONTROL), then its bytes."""
+    from hil.compact import Sender
+
+    sel = {codec.ids[n]: i for i, n in enumerate(("SENSE", "REF_TRAJ", "REF_SLOPE", "CONTROL"))}
+    sender = Sender(codec, 1000)
+    ops = bytearray()
+    for k in range(40):
+        frames, _ = sender.step(k, 1e-4 * k, 0.02, -0.1, 0.01 * k, 0.2, 0.5 if k < 20 else 0.0,
+                                0.1 if k < 30 else 0.0)
+        for can_id, data in frames:
+            ops += bytes([6, sel[can_id]]) + data
+        ops += b"\xc0"
+    return bytes(ops)
 
 
 # -- running -----------------------------------------------------------------------------------

@@ -42,6 +42,27 @@ class Defect:
 
 
 DEFECTS = [
+    Defect("compact-stale-ref", "firmware/app/compact.h",
+           "int fresh = c->have_traj != 0u && c->have_slope != 0u && c->n <= c->max_age;",
+           "int fresh = c->have_traj != 0u && c->have_slope != 0u;",
+           ("tests/test_compact.py::test_firmware_compact_setpoints_expire",),
+           "compact profile: set-points never expire (a planner that died goes on steering)"),
+    Defect("compact-velocity", "firmware/app/compact.h",
+           "int64_t dd = 3 * (int64_t)x - 4 * (int64_t)c->x0 + (int64_t)c->x1;",
+           "int64_t dd = 3 * (int64_t)x - 4 * (int64_t)c->x0 + (int64_t)c->x0;",
+           ("tests/test_compact.py::test_decoder_c_equals_python",),
+           "compact profile: the device's second-order velocity uses the wrong sample"),
+    Defect("compact-sense-window", "firmware/app/app.c",
+           "if (ctr_fresh(*ctr, last, valid, UPRISE_E2E_P11_COUNTER_MOD, UPRISE_E2E_MAX_DELTA_P11,\n"
+           "                  (uint8_t)UPRISE_CMD_RUN) == 0) {",
+           "if (ctr_fresh(*ctr, last, valid, UPRISE_E2E_P11_COUNTER_MOD, UPRISE_E2E_MAX_DELTA_P11,\n"
+           "                  (uint8_t)UPRISE_CMD_RESET) == 0) {",
+           ("tests/test_compact.py::test_firmware_compact_rejects_bad_sense_and_ref_frames",),
+           "compact profile: a replayed SENSE is acted on (no counter window)"),
+    Defect("compact-harness-slope", "hil/compact.py",
+           "            self.dec.slope(a16, p16)\n", "",
+           ("tests/test_compact.py::test_hil_run_compact_over_pty_is_bit_exact",),
+           "harness: its copy of the device's decoding misses REF_SLOPE (the check must see it)"),
     Defect("cobs-ff", "firmware/common/cobs.c",
            "if (code != 0xFFu && in < len) {", "if (in < len) {",
            ("tests/test_exact.py::test_c_cobs_known_vectors", "tests/test_exact.py::test_c_cobs_long_blocks_and_round_trip"),

@@ -2,7 +2,9 @@
  * and its tick: an op stream, every reply and the drive torque checked by the shadow model.
  * Ids are drawn mostly from the protocol's own so that valid steps happen often; with op bit 3
  * on a right-length COMMIT / STATE_FD gets a valid E2E header (the counter is the fuzzer's) and
- * COMMIT.parts_crc over the last parts delivered, so authentic steps are reached too. */
+ * COMMIT.parts_crc over the last parts delivered, so authentic steps are reached too. Id 6 is
+ * the compact profile: the next byte picks SENSE, REF_TRAJ, REF_SLOPE or CONTROL (protected
+ * alike when op bit 3 is on). */
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -14,7 +16,9 @@
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
     static const uint32_t ids[8] = {UPRISE_ID_STATE_X, UPRISE_ID_STATE_TH, UPRISE_ID_REF_X, UPRISE_ID_REF_A,
-                                    UPRISE_ID_COMMIT, UPRISE_ID_STATE_FD, UPRISE_ID_TORQUE, 0u};
+                                    UPRISE_ID_COMMIT, UPRISE_ID_STATE_FD, 1u, 0u};
+    static const uint32_t compact_ids[4] = {UPRISE_ID_SENSE, UPRISE_ID_REF_TRAJ, UPRISE_ID_REF_SLOPE,
+                                            UPRISE_ID_CONTROL};
     size_t i = 0;
     uint8_t parts[UPRISE_E2E_PARTS_LEN];
     memset(parts, 0, sizeof parts);
@@ -30,12 +34,15 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
             if (i + 2 > size) break;
             id = (uint32_t)(data[i] | (data[i + 1] << 8)) & 0x7FFu;
             i += 2;
+        } else if (id == 1u) {                /* the compact profile */
+            if (i >= size) break;
+            id = compact_ids[data[i++] & 3u];
         }
         uint8_t len;
         int protect = 0;
         if ((op & 0x30u) == 0u) {             /* mostly the right length */
             protect = (op & 0x08u) != 0u;
-            len = id == UPRISE_ID_STATE_FD ? 48u : 8u;
+            len = id == UPRISE_ID_STATE_FD ? 48u : (id == UPRISE_ID_CONTROL ? 3u : 8u);
         } else {
             if (i >= size) break;
             len = (uint8_t)(data[i++] % 65u);
@@ -55,6 +62,15 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
             uprise_e2e_protect_commit(buf, (uint8_t)(buf[1] % 15u));
         } else if (protect && id == UPRISE_ID_STATE_FD) {
             uprise_e2e_protect_state_fd(buf, buf[2]);
+        } else if (protect && id == UPRISE_ID_SENSE) {
+            uprise_e2e_protect_sense(buf, (uint8_t)(buf[1] % 15u));
+        } else if (protect && id == UPRISE_ID_REF_TRAJ) {
+            uprise_e2e_protect_ref_traj(buf, (uint8_t)(buf[1] % 15u));
+        } else if (protect && id == UPRISE_ID_REF_SLOPE) {
+            buf[6] = buf[7] = 0u;
+            uprise_e2e_protect_ref_slope(buf, (uint8_t)(buf[1] % 15u));
+        } else if (protect && id == UPRISE_ID_CONTROL) {
+            uprise_e2e_protect_control(buf, (uint8_t)(buf[1] % 15u));
         }
         app_on_frame(id, buf, len);
     }

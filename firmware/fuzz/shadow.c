@@ -7,6 +7,7 @@
 #include "app.h"
 #include "uprise_law.h"
 #include "uprise_proto.h"
+#include "compact.h"
 
 void real_app_on_frame(uint32_t id, const uint8_t *data, uint8_t len);
 void real_app_on_bad_frame(void);
@@ -35,6 +36,13 @@ static struct {
     int had_step;          /* a complete fresh step has run: TIMEOUT can fire */
     uint32_t ticks_since_commit;
     uint32_t parts_age;
+    /* compact profile: the law inputs come from the on-board decoding (compact.h, proven
+     * equal to the harness's by tests/test_compact.py); what this model states on its own is
+     * when a SENSE may give torque: authentic, fresh, after CONTROL(RESET) and set-points */
+    uprise_compact_t cmp;
+    int ctr_valid_c[4];    /* SENSE, REF_TRAJ, REF_SLOPE, CONTROL */
+    unsigned last_ctr_c[4];
+    int compact_step;      /* the step being handled is a SENSE: the reply is TORQUE_C */
 } m;
 
 #define SEQ_WINDOW 16u
@@ -146,6 +154,69 @@ static void end_step(void)
     }
 }
 
+/* The compact profile's frames: 1 if handled here. */
+static int compact_frame(uint32_t id, const uint8_t *data, uint8_t len)
+{
+    uint8_t ctr = 0u;
+    if (id == UPRISE_ID_CONTROL && len == 3u && uprise_e2e_check_control(data, &ctr) == UPRISE_E2E_OK
+            && data[2] == UPRISE_CMD_RESET && ctr < 15u) {
+        drop_parts();
+        m.latched = 0;
+        memset(m.ctr_valid_c, 0, sizeof m.ctr_valid_c);
+        m.ctr_valid_c[3] = 1;
+        m.last_ctr_c[3] = ctr;
+        m.seq_valid = 0;
+        m.last_seq = 0;
+        uprise_compact_reset(&m.cmp, UPRISE_CONTROL_HZ);
+        real_app_on_frame(id, data, len);
+        return 1;
+    }
+    if (id == UPRISE_ID_REF_TRAJ && len == 8u && uprise_e2e_check_ref_traj(data, &ctr) == UPRISE_E2E_OK
+            && ctr_ok(ctr, &m.ctr_valid_c[1], &m.last_ctr_c[1], 15u, UPRISE_E2E_MAX_DELTA_P11, 0u)) {
+        uprise_compact_traj(&m.cmp, get_i32(data + 2), (int16_t)(uint16_t)(data[6] | (data[7] << 8)));
+        real_app_on_frame(id, data, len);
+        return 1;
+    }
+    if (id == UPRISE_ID_REF_SLOPE && len == 8u && data[6] == 0u && data[7] == 0u
+            && uprise_e2e_check_ref_slope(data, &ctr) == UPRISE_E2E_OK
+            && ctr_ok(ctr, &m.ctr_valid_c[2], &m.last_ctr_c[2], 15u, UPRISE_E2E_MAX_DELTA_P11, 0u)) {
+        uprise_compact_slope(&m.cmp, (int16_t)(uint16_t)(data[2] | (data[3] << 8)),
+                             (int16_t)(uint16_t)(data[4] | (data[5] << 8)));
+        real_app_on_frame(id, data, len);
+        return 1;
+    }
+    if (id == UPRISE_ID_SENSE && len == 8u && uprise_e2e_check_sense(data, &ctr) == UPRISE_E2E_OK) {
+        int had = m.ctr_valid_c[0];
+        unsigned prev = m.last_ctr_c[0];
+        if (!ctr_ok(ctr, &m.ctr_valid_c[0], &m.last_ctr_c[0], 15u, UPRISE_E2E_MAX_DELTA_P11, 0u)) {
+            return 0;                   /* rejected: a bad frame for the model too */
+        }
+        unsigned d = had ? (ctr + 15u - prev) % 15u : 1u;
+        uprise_compact_in_t ci;
+        int held = uprise_compact_sense(&m.cmp, d, (uint16_t)(data[2] | (data[3] << 8)),
+                                        (int16_t)(uint16_t)(data[4] | (data[5] << 8)),
+                                        (int16_t)(uint16_t)(data[6] | (data[7] << 8)), &ci);
+        int32_t in[8] = {ci.x, ci.xdot, ci.theta, ci.thetadot, ci.x_d, ci.xdot_d, ci.xddot_d, ci.phi};
+        drop_parts();
+        uint16_t seq = (uint16_t)(m.last_seq + d);
+        accept_seq(seq);
+        m.step_ctr = ctr;
+        m.compact_step = 1;
+        if (held) {
+            begin_step(in, 0u, seq);
+        } else {                        /* no valid set-point: INCOMPLETE, nothing latched */
+            m.in_step = 1;
+            m.step_ok = 0;
+            m.step_seq = seq;
+        }
+        real_app_on_frame(id, data, len);
+        end_step();
+        m.compact_step = 0;
+        return 1;
+    }
+    return 0;
+}
+
 void app_on_bad_frame(void)
 {
     shadow_bad_frames++;
@@ -228,16 +299,46 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
             return;
         }
     }
+    if (compact_frame(id, data, len)) {
+        return;
+    }
     drop_parts();                       /* anything else is a bad frame: the parts are gone */
     real_app_on_frame(id, data, len);   /* ... and it must change nothing else torque-wise */
 }
 
 void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
 {
+    uint8_t ctr = 0u;
+    if (id == UPRISE_ID_TORQUE_C) {
+        if (len != UPRISE_LEN_TORQUE_C || uprise_e2e_check_torque_c(data, &ctr) != UPRISE_E2E_OK) {
+            shadow_fail("a TORQUE_C of the wrong length or without a valid E2E header");
+        }
+        shadow_torques++;
+        int32_t tau = (int32_t)(int16_t)(uint16_t)(data[2] | (data[3] << 8)) * (int32_t)(1L << UPRISE_SHIFT_TORQUE_C_TAU);
+        uint8_t fault = (uint8_t)(data[4] & 0x0Fu);
+        if (mag(tau) > (int64_t)UPRISE_TAU_LIMIT) {
+            shadow_fail("S2: |tau| beyond UPRISE_TAU_LIMIT (TORQUE_C)");
+        }
+        if (fault != 0u && tau != 0) {
+            shadow_fail("S2: non-zero tau with a fault (TORQUE_C)");
+        }
+        if (!m.in_step || !m.compact_step) {
+            shadow_fail("S1: TORQUE_C outside the handling of a SENSE");
+        }
+        if (ctr != m.step_ctr) {
+            shadow_fail("S1: TORQUE_C does not echo the SENSE's E2E counter");
+        }
+        if (tau != 0 && !m.step_ok) {
+            shadow_fail("S1: non-zero torque without a valid, fresh SENSE step");
+        }
+        if (shadow_forward != 0) {
+            shadow_forward(id, data, len);
+        }
+        return;
+    }
     if (len != 8u) {
         shadow_fail("reply of a length other than 8");
     }
-    uint8_t ctr = 0u;
     if ((id == UPRISE_ID_TORQUE && uprise_e2e_check_torque(data, &ctr) != UPRISE_E2E_OK)
             || (id == UPRISE_ID_STATUS && uprise_e2e_check_status(data, &ctr) != UPRISE_E2E_OK)
             || (id == UPRISE_ID_STATUS_E2E && uprise_e2e_check_status_e2e(data, &ctr) != UPRISE_E2E_OK)) {
@@ -253,7 +354,7 @@ void transport_send(uint32_t id, const uint8_t *data, uint8_t len)
         if (fault != 0u && tau != 0) {
             shadow_fail("S2: non-zero tau with a fault");
         }
-        if (!m.in_step) {
+        if (!m.in_step || m.compact_step) {
             shadow_fail("S1: TORQUE outside the handling of a COMMIT");
         }
         if (ctr != m.step_ctr) {
@@ -306,6 +407,7 @@ void shadow_reset(void)
 {
     memset(&m, 0, sizeof m);
     m.ticks_since_ok = 0xFFFFFFFFu;
+    uprise_compact_reset(&m.cmp, UPRISE_CONTROL_HZ);
     shadow_torques = shadow_statuses = shadow_bad_frames = 0u;
     shadow_log_len = 0u;
     app_init(0u);
