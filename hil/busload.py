@@ -83,6 +83,7 @@ def step_report(kind: str, rate_hz: float, bitrate: int, data_bitrate: int | Non
 
 
 PROFILES = [  # (name, request frames, reply frames, FD data rate)
+    ("classic, compact (8 B SENSE + 5 B TORQUE_C; REF frames on change)", [(8, False)], [(5, False)], None),
     ("classic, full precision (5 x 8 B request + 8 B TORQUE)", [(8, False)] * 5, [(8, False)], None),
     ("CAN FD (48 B STATE_FD + 8 B TORQUE), data phase 2 Mbit/s", [(48, True)], [(8, False)], 2000000),
     ("CAN FD (48 B STATE_FD + 8 B TORQUE), data phase 5 Mbit/s", [(48, True)], [(8, False)], 5000000),

@@ -179,6 +179,8 @@ class Sender:
         from host.errors import UserError
 
         why = compact_problem(codec.schema, codec.qformats)
+        if not why and (hz != int(hz) or not 1 <= hz <= 10000):
+            why = f"rate.control_hz = {hz:g} is not a whole number of Hz in 1..10000 (the device counts periods)"
         if why:
             raise UserError(f"--profile compact: {why} (docs/protocol.md, \"Compact profile\")")
         self.codec, self.hz, self.x_origin = codec, int(hz), float(x_origin)

@@ -213,11 +213,6 @@ class Runner:
             from hil import engine
 
             ep = engine.endpoint(self.link)
-            if self.compact:
-                if self.opt.engine == "on":
-                    raise UserError("--engine on: the compiled engine does not speak the compact profile yet "
-                                    "(the Python loop does)")
-                ep = None
             if ep is None and self.opt.engine == "on":
                 raise UserError(f"--engine on: the link {self.link.spec} has no file descriptor for the "
                                 f"compiled engine (python-can virtual bus, in-process reference or a wrapper)")
@@ -257,9 +252,12 @@ class Runner:
             r = engine.run_engine(mod, tr, self.link, ep, self.scenario, self.law.qformats,
                               realtime=self.opt.realtime, reply_timeout=self.opt.reply_timeout,
                               deadline=self.deadline, abort_after_silent=ABORT_AFTER_SILENT,
-                              log_frames=getattr(self.link, "_logger", None) is not None)
+                              log_frames=getattr(self.link, "_logger", None) is not None,
+                              compact=self.compact)
             run_state = list(r.state)
         tr.engine = "compiled"
+        if self.compact:                          # what the engine's copy of the Sender sent
+            self.sender.ref_frames, self.sender.steps = tr.counts.get("ref_frames", 0), tr.steps
         if tr.aborted.startswith("plant"):       # say it as host.sim.domain_check does
             from host.sim import domain_check
 

@@ -429,3 +429,31 @@ def test_default_classic_run_over_vcan0_is_two_frames_per_step(law_dir, tmp_path
     assert bus["load_worst_with_ref_pct"] <= 50.0
     print(f"\nvcan0 candump: {dict(by_id)}; {sum(by_id.values()) / steps:.4f} frames per step in all; "
           f"bus {bus['load_worst_pct']} % worst, {bus['load_worst_with_ref_pct']} % with the REF frames")
+
+
+@pytest.mark.parametrize("scenario", ["paper-terrain", "robust-stabilize"])
+def test_compiled_and_python_loops_send_the_same_compact_steps(scenario, tmp_path):
+    """The engine's copy of the sender (engine.c) and hil/compact.py's: over the host port,
+    the same decoded inputs at every step, the same REF frames, the same torques."""
+    import numpy as np
+
+    from codegen.generate import generate
+    from hil.dut_host import launch
+    from hil.links import parse_link
+    from hil.runner import RunOptions, Runner, load_law
+    from host.scenario import load_scenario
+
+    sc = load_scenario(scenario)
+    law_dir = generate(sc.config, tmp_path / "law")
+    law, _ = load_law(str(law_dir), "on", sc.config)
+    out = {}
+    for eng in ("on", "off"):
+        opts = RunOptions(steps=2500, tolerance=law.tolerance, progress=False, deadline=float("inf"),
+                          profile="compact", engine=eng)
+        with launch(law_dir=law_dir, config=sc.config) as spec, parse_link(spec) as lk:
+            runner = Runner(sc, lk, law, opts)
+            rep = runner.run()
+        assert rep["pass"] and rep["engine"] == ("compiled" if eng == "on" else "python"), rep["failures"]
+        out[eng] = (runner.trace.raw[:2500].copy(), runner.trace.tau_raw[:2500].copy(), rep["compact"])
+    assert np.array_equal(out["on"][0], out["off"][0]) and np.array_equal(out["on"][1], out["off"][1])
+    assert out["on"][2] == out["off"][2] and out["on"][2]["ref_frames"] > 2

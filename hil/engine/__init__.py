@@ -71,7 +71,8 @@ def build(cfg, friction: str, qformats):
     cdef = _cdef()
     h = hashlib.sha256()
     for part in [plant, proto, cdef, " ".join(CFLAGS), *(p.read_text() for p in SOURCES),
-                 *(p.read_text() for p in FIRMWARE_COMMON.glob("*.h")), (HERE / "engine_api.h").read_text()]:
+                 *(p.read_text() for p in FIRMWARE_COMMON.glob("*.h")), (HERE / "engine_api.h").read_text(),
+                 (FIRMWARE_COMMON.parent / "app" / "compact.h").read_text()]:
         h.update(part.encode())
     key = h.hexdigest()[:20]
     modname = f"_uprise_engine_{key}"
@@ -154,7 +155,8 @@ class Realtime:
 
 
 def run_engine(lib, trace, link, kind_fd, scenario, qformats, *, realtime: bool, reply_timeout: float,
-               deadline: float, abort_after_silent: int, log_frames: bool, spin: float = 50e-6):
+               deadline: float, abort_after_silent: int, log_frames: bool, spin: float = 50e-6,
+               compact: bool = False):
     """Run trace.n steps through the engine; fills ``trace`` and returns the C run struct."""
     from hil.codec import LAW_INPUTS
 
@@ -183,6 +185,12 @@ def run_engine(lib, trace, link, kind_fd, scenario, qformats, *, realtime: bool,
     for i, key in enumerate((*LAW_INPUTS, "tau")):
         r.q[i] = qformats[key]
     r.first_cmd = 1
+    if compact:                                # hil.compact.Sender's policy, its constants
+        from hil import compact as cp
+
+        r.compact, r.control_hz, r.keepalive = 1, int(cfg.rate.control_hz), cp.KEEPALIVE
+        r.x_origin = float(scenario.initial[0])
+        r.thr_x, r.thr_v, r.thr_a = cp.THRESHOLD_X, cp.THRESHOLD_V, cp.THRESHOLD_A
     r.n_seg = len(slopes)
     r.ends, r.slopes = ptr("double *", ends), ptr("double *", slopes)
     r.ref, r.noise, r.dist = (ptr("double *", trace.inputs_ref), ptr("double *", trace.noise),
@@ -239,7 +247,7 @@ def run_engine(lib, trace, link, kind_fd, scenario, qformats, *, realtime: bool,
     trace.t0 = float(r.t0)
     trace.counts = {name: int(getattr(r, name)) for name in (
         "tx_frames", "rx_frames", "status_frames", "bad_frames", "rx_packets", "bad_packets", "resync_packets", "stale", "no_reply",
-        "missed_loop", "missed_device", "tx_short")}
+        "missed_loop", "missed_device", "tx_short", "ref_frames")}
     if rc == C.ENG_ABORT:
         why = ABORT_REASONS.get(int(r.abort_code), f"code {int(r.abort_code)}")
         if int(r.abort_errno) == -1:

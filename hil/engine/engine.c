@@ -29,6 +29,7 @@
 #include "plant.h"
 #include "serlink.h"
 #include "uprise_proto.h"
+#include "compact.h"
 
 #define MAX_REQ 5
 /* eng_run_t.q holds the inputs' formats and tau's (engine_api.h): the contract's size. */
@@ -46,6 +47,12 @@ static int g_synced;            /* serial: a good packet has been decoded */    
 static int g_got;               /* TORQUE(g_reply_seq) arrived */
 static uint8_t g_flags, g_fault;
 static int32_t g_tau;
+/* compact profile (hil/compact.py Sender, the same policy and arithmetic) */
+static uprise_compact_t g_dec;  /* the device's decoding, replayed on what we send */
+static uint8_t g_ctr_c[4];      /* SENSE, REF_TRAJ, REF_SLOPE, CONTROL sender counters */
+static int32_t g_age_traj, g_age_slope;
+static int g_held_valid;
+static int16_t g_held_a, g_held_p;
 
 double eng_now(void)
 {
@@ -162,6 +169,23 @@ static void on_reply(eng_run_t *r, uint32_t id, const uint8_t *data, uint8_t len
         } else {
             r->stale++;
             event(r, EV_STALE_SEQ, seq, g_reply_seq);
+        }
+    } else if (id == UPRISE_ID_TORQUE_C && len == UPRISE_LEN_TORQUE_C
+               && uprise_e2e_check_torque_c(data, &ctr) == UPRISE_E2E_OK) {
+        uint8_t crc, ctr_byte, status;
+        int16_t tau16;
+        uprise_unpack_torque_c(data, &crc, &ctr_byte, &tau16, &status);
+        if ((int)ctr == g_reply_seq && !g_got) { /* hil.compact.unfold_status */
+            g_got = 1;
+            g_fault = (uint8_t)(status & 0x0Fu);
+            g_flags = (uint8_t)(((status & 0x10u) ? UPRISE_LAWFLAG_SATURATED : 0u)
+                                | ((status & 0x20u) ? UPRISE_LAWFLAG_ENVELOPE : 0u)
+                                | ((status & 0x40u) ? UPRISE_LAWFLAG_OVERFLOW : 0u)
+                                | ((status & 0x80u) ? UPRISE_LAWFLAG_FRESH : 0u));
+            g_tau = (int32_t)tau16 * (int32_t)(1L << UPRISE_SHIFT_TORQUE_C_TAU);
+        } else {
+            r->stale++;
+            event(r, EV_STALE_SEQ, ctr, g_reply_seq);
         }
     } else if (id == UPRISE_ID_STATUS && len == UPRISE_LEN_STATUS
                && uprise_e2e_check_status(data, &ctr) == UPRISE_E2E_OK && status_boot(data)
@@ -300,6 +324,116 @@ static int send_step(eng_run_t *r, const int32_t *raw, uint16_t seq, uint8_t cmd
     return write_all(r, wire, n);
 }
 
+static int16_t sat16q(double v, int q)
+{
+    int32_t r = eng_quantise(v, q);
+    return (int16_t)(r > 32767 ? 32767 : (r < -32767 ? -32767 : r));
+}
+
+static uint8_t next_c(int i)
+{
+    g_ctr_c[i] = (uint8_t)((g_ctr_c[i] + 1u) % UPRISE_E2E_P11_COUNTER_MOD);
+    return g_ctr_c[i];
+}
+
+/* hil.compact.Sender.step: this period's frames (CONTROL at step 0, REF_SLOPE and REF_TRAJ
+ * when needed, SENSE last), and in raw the law inputs the device decodes from them. */
+static int send_compact(eng_run_t *r, const double *in, int32_t *raw, int64_t k)
+{
+    uint32_t ids[4];
+    uint8_t d[4][UPRISE_FRAME_LEN];
+    uint8_t lens[4];
+    int n = 0;
+    double t = eng_now();
+    if (k == 0) {
+        uprise_compact_reset(&g_dec, (uint32_t)r->control_hz);
+        g_held_valid = 0;
+        g_age_traj = g_age_slope = r->keepalive;
+        uprise_pack_control(d[n], 0u, 0u, (uint8_t)UPRISE_CMD_RESET);
+        uprise_e2e_protect_control(d[n], next_c(3));
+        ids[n] = UPRISE_ID_CONTROL;
+        lens[n++] = (uint8_t)UPRISE_LEN_CONTROL;
+    }
+    int16_t a16 = sat16q(in[SIG_XDDOT_D], UPRISE_Q_REF_SLOPE_XDDOT_D);
+    int16_t p16 = sat16q(in[SIG_PHI], UPRISE_Q_REF_SLOPE_PHI);
+    if (!g_held_valid || g_held_p != p16 || g_age_slope >= r->keepalive
+            || fabs((double)g_held_a - (double)a16) > r->thr_a * ldexp(1.0, UPRISE_Q_REF_SLOPE_XDDOT_D)) {
+        uprise_pack_ref_slope(d[n], 0u, 0u, a16, p16);
+        uprise_e2e_protect_ref_slope(d[n], next_c(2));
+        ids[n] = UPRISE_ID_REF_SLOPE;
+        lens[n++] = (uint8_t)UPRISE_FRAME_LEN;
+        uprise_compact_slope(&g_dec, a16, p16);
+        g_held_valid = 1;
+        g_held_a = a16;
+        g_held_p = p16;
+        g_age_slope = 0;
+        r->ref_frames++;
+    }
+    int32_t xq = eng_quantise(in[SIG_X_D] - r->x_origin, r->q[SIG_X_D]);
+    int32_t vq = eng_quantise(in[SIG_XDOT_D], r->q[SIG_XDOT_D]);
+    int32_t ex = 0;
+    int32_t ev = 0;
+    uprise__compact_ref(&g_dec, &ex, &ev);
+    if (!g_dec.have_traj || g_age_traj >= r->keepalive
+            || fabs((double)ex - (double)xq) > r->thr_x * ldexp(1.0, r->q[SIG_X_D])
+            || fabs((double)ev - (double)vq) > r->thr_v * ldexp(1.0, r->q[SIG_XDOT_D])) {
+        int16_t v16 = sat16q(in[SIG_XDOT_D], UPRISE_Q_REF_TRAJ_XDOT_D);
+        uprise_pack_ref_traj(d[n], 0u, 0u, xq, v16);
+        uprise_e2e_protect_ref_traj(d[n], next_c(1));
+        ids[n] = UPRISE_ID_REF_TRAJ;
+        lens[n++] = (uint8_t)UPRISE_FRAME_LEN;
+        uprise_compact_traj(&g_dec, xq, v16);
+        g_age_traj = 0;
+        r->ref_frames++;
+    }
+    uint16_t enc = (uint16_t)((uint32_t)eng_quantise(in[SIG_X] - r->x_origin, UPRISE_Q_SENSE_ENC) & 0xFFFFu);
+    int16_t th16 = sat16q(in[SIG_THETA], UPRISE_Q_SENSE_THETA);
+    int16_t thd16 = sat16q(in[SIG_THETADOT], UPRISE_Q_SENSE_THETADOT);
+    uprise_pack_sense(d[n], 0u, 0u, enc, th16, thd16);
+    uint8_t c = next_c(0);
+    uprise_e2e_protect_sense(d[n], c);
+    ids[n] = UPRISE_ID_SENSE;
+    lens[n++] = (uint8_t)UPRISE_FRAME_LEN;
+    uprise_compact_in_t ci;
+    (void)uprise_compact_sense(&g_dec, 1u, enc, th16, thd16, &ci);
+    raw[SIG_X] = ci.x;
+    raw[SIG_XDOT] = ci.xdot;
+    raw[SIG_THETA] = ci.theta;
+    raw[SIG_THETADOT] = ci.thetadot;
+    raw[SIG_X_D] = ci.x_d;
+    raw[SIG_XDOT_D] = ci.xdot_d;
+    raw[SIG_XDDOT_D] = ci.xddot_d;
+    raw[SIG_PHI] = ci.phi;
+    g_age_traj++;
+    g_age_slope++;
+    g_expect_ctr = g_reply_seq = c;
+    for (int i = 0; i < n; i++) {
+        log_frame(r, ids[i], d[i], lens[i], 0, t);
+    }
+    r->tx_frames += n;
+    if (r->link == ENG_LINK_CAN) {
+        for (int i = 0; i < n; i++) {
+            struct can_frame f;
+            memset(&f, 0, sizeof f);
+            f.can_id = ids[i];
+            f.can_dlc = lens[i];
+            memcpy(f.data, d[i], lens[i]);
+            if (write_all(r, &f, CAN_MTU) != 0) {
+                return -1;
+            }
+        }
+        return 0;
+    }
+    uint8_t payload[SERLINK_MAX_PAYLOAD];
+    uint8_t wire[SERLINK_MAX_WIRE];
+    size_t off = 0u;
+    for (int i = 0; i < n; i++) { /* at most 3 + 3 x 11 + 11 bytes: one packet */
+        put_record(payload, &off, ids[i], d[i], lens[i]);
+    }
+    size_t w = serlink_encode(payload, off, wire, sizeof wire);
+    return write_all(r, wire, w);
+}
+
 /* Read what is there without blocking; -1 when the link is gone. */
 static int drain(eng_run_t *r)
 {
@@ -403,7 +537,9 @@ static int bad_args(const eng_run_t *r)
 {
     return r->n_steps <= 0 || r->substeps <= 0 || !(r->dt > 0) || !(r->h > 0) || r->n_seg <= 0 ||
            !(r->reply_timeout > 0) || r->abort_after_silent <= 0 || r->fd < 0 || r->tr_state == NULL ||
-           r->link < ENG_LINK_SERIAL || r->link > ENG_LINK_CANFD || r->k < 0 || r->k > r->n_steps;
+           r->link < ENG_LINK_SERIAL || r->link > ENG_LINK_CANFD || r->k < 0 || r->k > r->n_steps ||
+           (r->compact && (r->link == ENG_LINK_CANFD || r->control_hz <= 0 || r->control_hz > 10000 ||
+                           r->keepalive <= 0 || UPRISE_COMPACT == 0));
 }
 
 int eng_run(eng_run_t *r)
@@ -425,6 +561,9 @@ int eng_run(eng_run_t *r)
         g_synced = 0;
         g_ctr_commit = (uint8_t)(UPRISE_E2E_P11_COUNTER_MOD - 1u); /* the first frame sent has 0 */
         g_ctr_fd = 0xFFu;
+        for (int i = 0; i < 4; i++) {
+            g_ctr_c[i] = (uint8_t)(UPRISE_E2E_P11_COUNTER_MOD - 1u); /* the first frame of each has 0 */
+        }
         g_st_last[0] = g_st_last[1] = -1;
         g_is_socket = fstat(r->fd, &sb) == 0 && S_ISSOCK(sb.st_mode);
         r->t0 = eng_now();
@@ -452,8 +591,10 @@ int eng_run(eng_run_t *r)
             in[SIG_XDOT_D] = r->ref[k * 3 + 1];
             in[SIG_XDDOT_D] = r->ref[k * 3 + 2];
             in[SIG_PHI] = plant_phi(s[0], r->ends, r->slopes, r->n_seg);
-            for (int i = 0; i < IN_N; i++) {
-                raw[i] = eng_quantise(in[i], r->q[i]);
+            if (!r->compact) {
+                for (int i = 0; i < IN_N; i++) {
+                    raw[i] = eng_quantise(in[i], r->q[i]);
+                }
             }
             memcpy(&r->tr_state[k * 4], s, 4 * sizeof s[0]);
             double sched = eng_now();
@@ -478,7 +619,9 @@ int eng_run(eng_run_t *r)
             r->tr_sched[k] = sched - r->t0;
             g_got = 0;
             r->cur_send = eng_now();
-            if (send_step(r, raw, seq, (uint8_t)(k == 0 ? r->first_cmd : 0)) != 0) {
+            int sent = r->compact ? send_compact(r, in, raw, k)
+                                  : send_step(r, raw, seq, (uint8_t)(k == 0 ? r->first_cmd : 0));
+            if (sent != 0) {
                 r->abort_code = ENG_ABORT_LINK_LOST;
                 return ENG_ABORT;
             }

@@ -56,6 +56,13 @@ typedef struct {
     int64_t abort_after_silent;
     int32_t q[9];          /* fraction bits: x xdot theta thetadot x_d xdot_d xddot_d phi tau */
     int32_t first_cmd;     /* cmd of step 0 (1 = RESET: clears faults latched before the run) */
+    int32_t compact;       /* 1: the compact classic profile (hil/compact.py Sender, compact.h) */
+    int32_t control_hz;    /* compact: the device's control rate (its decoding's T) */
+    int32_t keepalive;     /* compact: each REF kind at least every this many periods */
+    double x_origin;       /* compact: where the robot is armed (odometry 0) */
+    double thr_x;          /* compact: REF_TRAJ when the device's x_d is off by more, m */
+    double thr_v;          /* ... or its xdot_d, m/s */
+    double thr_a;          /* compact: REF_SLOPE when the held xddot_d is off by more, m/s^2 */
     int32_t n_seg;         /* terrain: segment i covers [ends[i-1], ends[i]) */
     const double *ends;    /* n_seg - 1 */
     const double *slopes;  /* n_seg, rad */
@@ -66,7 +73,7 @@ typedef struct {
     /* -- trace, one row per step, preallocated by the caller ------------------------- */
     double *tr_state;      /* n x 4: true state at the start of the step */
     double *tr_in;         /* n x 8: the physical law inputs (theta with noise) */
-    int32_t *tr_raw;       /* n x 8: what went on the wire */
+    int32_t *tr_raw;       /* n x 8: what went on the wire (compact: what the device decodes) */
     int32_t *tr_tau;       /* n: raw torque of TORQUE(seq), 0 without a reply */
     uint8_t *tr_flags;
     uint8_t *tr_fault;
@@ -96,6 +103,7 @@ typedef struct {
     int64_t missed_loop;   /* real time: periods lost by the loop itself */
     int64_t missed_device; /* real time: periods lost waiting for a late reply */
     int64_t tx_short;      /* writes that could not complete at once (EAGAIN) */
+    int64_t ref_frames;    /* compact: REF_TRAJ + REF_SLOPE frames sent */
     int32_t prev_late;
     int32_t abort_code;
     int32_t abort_errno;   /* errno of the failed call; -1: the other end closed the connection */
