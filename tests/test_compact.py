@@ -424,6 +424,12 @@ def test_default_classic_run_over_vcan0_is_two_frames_per_step(law_dir, tmp_path
     assert set(by_id) <= {ids[n] for n in ("SENSE", "TORQUE_C", "REF_TRAJ", "REF_SLOPE", "CONTROL", "STATUS",
                                            "STATUS_E2E")}
     assert events / steps < 0.05, by_id
+    import cantools           # ordinary tools decode the traffic with the generated DBC
+
+    db = cantools.database.load_file(str(law_dir / "uprise.dbc"))
+    decoded = [db.decode_message(m.arbitration_id, m.data) for m in can.LogReader(str(log))]
+    thetas = [d["theta"] for d in decoded if set(d) >= {"enc", "theta", "thetadot"}]
+    assert len(thetas) == steps and abs(thetas[0] - 0.2) < 1e-4 and max(map(abs, thetas)) < 1.0
     bus = rep["bus"]
     assert (bus["frames_per_step"], bus["bits_per_step_worst"], bus["load_worst_pct"]) == (2, 240, 48.0)
     assert bus["load_worst_with_ref_pct"] <= 50.0
