@@ -59,12 +59,12 @@ def builds(law_dir, tmp_path_factory):
     return {b: firmware.build_stm32(law_dir, tmp_path_factory.mktemp(b), board=b) for b in ("f405", "f103", "f100")}
 
 
-def closed_loop(elf, board, link, law_dir, steps=None):
+def closed_loop(elf, board, link, law_dir, steps=None, profile="full"):
     """Runner against an EmuDut; returns (report, profile, device torques)."""
     sc = load_scenario(SCENARIO)
     law, _ = load_law(str(law_dir), "on", sc.config, also_accept=(_law_cfg().digest(),))
     opts = RunOptions(steps=steps, reply_timeout=REPLY_TIMEOUT_S, tolerance=law.tolerance, check_cffi=True,
-                      progress=False, deadline=float("inf"))
+                      progress=False, deadline=float("inf"), profile=profile)
     with dut_emu.EmuDut(elf, board, control_hz=sc.config.rate.control_hz) as dut:
         spec = dut.start(link)
         with parse_link(spec) as lk:
@@ -279,10 +279,12 @@ def patched_build(law_dir, tmp_path, monkeypatch, board, old, new):
 
 
 def test_filter_bank_in_mask_mode_breaks_the_run(law_dir, tmp_path, monkeypatch):
-    """bxcan.c sets its banks to identifier-list mode; in mask mode FR1 = 0x120 | 0x121 << 16
-    is id 0x120 with mask 0x121, which drops STATE_TH (0x121): every step is INCOMPLETE."""
+    """bxcan.c sets its banks to identifier-list mode; in mask mode each pair of ids becomes an
+    id and a mask: bank 1's second filter is id 0x141 with mask 0x142, and no filter passes
+    REF_SLOPE (0x142): no set-point ever arrives, every compact step is INCOMPLETE."""
     elf = patched_build(law_dir, tmp_path, monkeypatch, "f103", "CAN_FM1R |= RX_BANK_MASK;", "CAN_FM1R &= ~RX_BANK_MASK;")
-    rep, prof, _, _ = closed_loop(elf, "f103", f"virtual:emu-{uuid.uuid4().hex[:8]}", law_dir, steps=30)
+    rep, prof, _, _ = closed_loop(elf, "f103", f"virtual:emu-{uuid.uuid4().hex[:8]}", law_dir, steps=30,
+                                  profile="compact")
     assert not rep["pass"]
     assert rep["fault_steps"] == 30 and set(rep["faults_seen"]) == {"INCOMPLETE"}
 

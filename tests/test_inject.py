@@ -169,8 +169,9 @@ def test_bad_inject_spec(spec, message):
     (["--dut", "host", "--inject", "silence=1.0s+0.01"], "less than twice the device's TIMEOUT"),
     (["--dut", "host", "--inject", "drop=0.1", "--realtime"], "runs in lockstep"),
     (["--dut", "reference", "--inject", "drop=0.1"], "the reference DUT has no firmware"),
-    (["--dut", "board", "--link", "virtual:inj", "--inject", "corrupt=0.1"], "corrupt: needs a serial link"),
-    (["--dut", "board", "--link", "virtual:inj", "--inject", "kill=@3"], "kill: needs --dut host"),
+    (["--dut", "board", "--link", "virtual:inj", "--bitrate", "1000000", "--inject", "corrupt=0.1"],
+     "corrupt: needs a serial link"),
+    (["--dut", "board", "--link", "virtual:inj", "--bitrate", "1000000", "--inject", "kill=@3"], "kill: needs --dut host"),
 ])
 def test_bad_inject_use_is_one_line(argv, message, law_dir):
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "paper-stabilize", "--law", str(law_dir),

@@ -100,9 +100,11 @@ def run_cli(tmp_path, mode, *extra, steps=40):
     dev.start()
     out = tmp_path / f"{mode}.json"
     try:
+        # the fake device speaks the full-precision profile: 81 % of a 1 Mbit/s bus (162 % of
+        # 500 kbit/s would be refused)
         rc = cmd_run.main([SCENARIO, "--dut", "board", "--link", f"virtual:{ch}", "--steps", str(steps),
                            "--deadline-ms", "60", "--timeout-ms", "400", "--json", str(out),
-                           "--no-progress", *extra])
+                           "--no-progress", "--profile", "full", "--bitrate", "1000000", *extra])
     finally:
         dev.stop.set()
         dev.join(2.0)
@@ -113,9 +115,9 @@ def test_correct_device_passes_and_says_cffi_was_not_checked(tmp_path, capsys):
     rc, rep = run_cli(tmp_path, "ok", "--log", str(tmp_path / "t.log"))
     assert rep["engine"] == "python"          # a virtual bus has no file descriptor
     assert rep["bus"]["kind"] == "can" and rep["bus"]["frame_bytes"] == [8] * 6
-    assert rep["bus"]["load_worst_pct"] == 162.0   # the full-precision classic profile at 500 kbit/s
+    assert rep["bus"]["load_worst_pct"] == 81.0    # the full-precision classic profile at 1 Mbit/s
     cap = capsys.readouterr()
-    assert "162.0 % of 500 kbit/s" in cap.err and "warning" in cap.err
+    assert "81.0 % of 1000 kbit/s" in cap.out and "warning" not in cap.err
     assert rc == 0, rep["failures"]
     assert rep["pass"] and rep["steps"] == 40 and rep["replies"] == 40
     assert rep["reference_check"]["max_abs_err"] <= 2.0 ** -rep["qformats"]["tau"]

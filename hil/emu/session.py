@@ -48,8 +48,8 @@ class _Schema:
         from codegen.proto import load_schema
 
         ids = {m.name: m.id for m in load_schema().messages}
-        self.commit = {ids["COMMIT"], ids["STATE_FD"]}
-        self.torque = ids["TORQUE"]
+        self.commit = {ids["COMMIT"], ids["STATE_FD"], ids["SENSE"]}   # a frame that ends a request
+        self.torque = {ids["TORQUE"], ids["TORQUE_C"]}                  # ... and its reply
 
 
 class EmuSession:
@@ -209,7 +209,7 @@ class EmuSession:
                 recs = framing.decode_packet(body) if body else []
             except framing.FramingError:
                 recs = []
-            if any(i == self.ids.torque for i, _ in recs):
+            if any(i in self.ids.torque for i, _ in recs):
                 self._on_reply(cycle)
         else:
             self._tx_pkt.append(byte)
@@ -261,7 +261,7 @@ class EmuSession:
 
         self.bus.send(can.Message(arbitration_id=fr.id, is_extended_id=fr.ext, is_remote_frame=fr.rtr,
                                   data=fr.data, dlc=len(fr.data)))
-        if fr.id == self.ids.torque and not fr.ext:
+        if fr.id in self.ids.torque and not fr.ext:
             self._on_reply(cycle)
 
     def _can_input(self, msg) -> None:
