@@ -40,6 +40,12 @@ typedef struct {
 } uprise_compact_t;
 
 #define UPRISE__I32_LIM 2147483647LL
+/* The arithmetic is called from several places: one copy of it, not one per call (flash). */
+#if defined(__GNUC__)
+#define UPRISE__ONCE static __attribute__((noinline, unused))
+#else
+#define UPRISE__ONCE static
+#endif
 
 static inline int32_t uprise__sat32(int64_t v)
 {
@@ -47,7 +53,7 @@ static inline int32_t uprise__sat32(int64_t v)
 }
 
 /* a / b rounded half away from zero, b > 0 (C division truncates toward zero). */
-static inline int64_t uprise__rdiv(int64_t a, int64_t b)
+UPRISE__ONCE int64_t uprise__rdiv(int64_t a, int64_t b)
 {
     int64_t q = a / b;
     int64_t r = a % b;
@@ -59,7 +65,7 @@ static inline int64_t uprise__rdiv(int64_t a, int64_t b)
 }
 
 /* round(num * 2^shift / div), div > 0, |num| < 2^62; saturated to the int32 range. */
-static inline int32_t uprise__scale(int64_t num, int shift, int64_t div)
+UPRISE__ONCE int32_t uprise__scale(int64_t num, int shift, int64_t div)
 {
     if (shift >= 0) {
         int64_t lim = INT64_C(0x3FFFFFFFFFFFFFFF) >> shift;
@@ -90,7 +96,7 @@ static inline void uprise_compact_reset(uprise_compact_t *c, uint32_t hz)
 }
 
 /* The extrapolated set-points at the current n. */
-static inline void uprise__compact_ref(const uprise_compact_t *c, int32_t *x_d, int32_t *xdot_d)
+UPRISE__ONCE void uprise__compact_ref(const uprise_compact_t *c, int32_t *x_d, int32_t *xdot_d)
 {
     int64_t n = (int64_t)((c->n > 4095u) ? 4095u : c->n); /* |a| n^2 < 2^55 (beyond max_age anyway) */
     int64_t hz = (int64_t)c->hz;
@@ -102,7 +108,7 @@ static inline void uprise__compact_ref(const uprise_compact_t *c, int32_t *x_d, 
 }
 
 /* REF_TRAJ: a new anchor (position now, velocity now; the held acceleration stays). */
-static inline void uprise_compact_traj(uprise_compact_t *c, int32_t x_d, int16_t xdot_d)
+UPRISE__ONCE void uprise_compact_traj(uprise_compact_t *c, int32_t x_d, int16_t xdot_d)
 {
     c->xd0 = x_d;
     c->vd0 = uprise__sat32((int64_t)xdot_d * ((int64_t)1 << UPRISE_SHIFT_REF_TRAJ_XDOT_D));
@@ -111,7 +117,7 @@ static inline void uprise_compact_traj(uprise_compact_t *c, int32_t x_d, int16_t
 }
 
 /* REF_SLOPE: re-anchor at the current extrapolation, then the new acceleration and slope. */
-static inline void uprise_compact_slope(uprise_compact_t *c, int16_t xddot_d, int16_t phi)
+UPRISE__ONCE void uprise_compact_slope(uprise_compact_t *c, int16_t xddot_d, int16_t phi)
 {
     if (c->have_traj != 0u) {
         int32_t x_d = 0;
@@ -128,7 +134,7 @@ static inline void uprise_compact_slope(uprise_compact_t *c, int16_t xddot_d, in
 
 /* One SENSE, d >= 1 periods after the previous one (the E2E counter's delta). Fills *in;
  * returns 1, or 0 when no valid set-point is held (none since RESET, or older than max_age). */
-static inline int uprise_compact_sense(uprise_compact_t *c, uint32_t d, uint16_t enc, int16_t theta,
+UPRISE__ONCE int uprise_compact_sense(uprise_compact_t *c, uint32_t d, uint16_t enc, int16_t theta,
                                        int16_t thetadot, uprise_compact_in_t *in)
 {
     int64_t hz = (int64_t)c->hz;
