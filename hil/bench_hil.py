@@ -22,7 +22,7 @@ from host.errors import UserError
 
 
 def bench_host(link_spec: str, scenario_name: str = "paper-stabilize", steps: int = 2000,
-               fd: bool = False, law_dir=None) -> dict:
+               fd: bool = False, law_dir=None, profile: str = "full") -> dict:
     """Lockstep steps/s against the host-port firmware on ``link_spec`` (a CAN link)."""
     import tempfile
     from pathlib import Path
@@ -41,7 +41,8 @@ def bench_host(link_spec: str, scenario_name: str = "paper-stabilize", steps: in
             law_dir = generate(sc.config, Path(tmp) / "law")
         law, reason = load_law(str(law_dir), "auto", sc.config)
         opts = RunOptions(steps=steps, deadline=1.0, progress=False, check_cffi=law.claw is not None,
-                          cffi_reason=reason, tolerance=law.tolerance if law.tolerance is not None else 1e-3)
+                          cffi_reason=reason, tolerance=law.tolerance if law.tolerance is not None else 1e-3,
+                          profile=profile)
         spec = stack.enter_context(dut_host.launch(link=link_spec, law_dir=law_dir, config=sc.config, fd=fd))
         link = stack.enter_context(parse_link(spec, fd=fd))
         return Runner(sc, link, law, opts, label="bench").run()
@@ -70,9 +71,11 @@ def table(channel: str = "vcan0", steps: int = 5000, pings: int = 5000) -> list[
 
         tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="uprise-bench-"))
         law_dir = generate(load_scenario("paper-stabilize").config, Path(tmp) / "law")
-        for fd, what in [(False, "closed loop, host-port firmware, classic CAN (5 frames out, 1 back)"),
-                         (True, "closed loop, host-port firmware, CAN FD (1 STATE_FD out, 1 TORQUE back)")]:
-            rep = bench_host(f"socketcan:{channel}", steps=steps, fd=fd, law_dir=law_dir)
+        for fd, prof, what in [
+                (False, "compact", "closed loop, host-port firmware, classic CAN compact (1 SENSE out, 1 TORQUE_C back)"),
+                (False, "full", "closed loop, host-port firmware, classic CAN full precision (5 frames out, 1 back)"),
+                (True, "full", "closed loop, host-port firmware, CAN FD (1 STATE_FD out, 1 TORQUE back)")]:
+            rep = bench_host(f"socketcan:{channel}", steps=steps, fd=fd, law_dir=law_dir, profile=prof)
             lat = rep["latency_ms"]
             rows.append({"what": what, "per_s": rep["steps_per_s"], "p50_ms": lat["p50"], "p99_ms": lat["p99"],
                          "ok": rep["pass"], "note": "all checks pass" if rep["pass"] else "; ".join(rep["failures"])})
@@ -132,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--scenario", default="paper-stabilize")
     p.add_argument("--fd", action="store_true")
+    p.add_argument("--profile", choices=("full", "compact"), default="full", help="with --dut host (docs/protocol.md)")
     p.add_argument("--responder", action=argparse.BooleanOptionalAction, default=None,
                    help="answer with the reference device in a thread (default: on for CAN links)")
     p.add_argument("--dut", choices=("responder", "host"), default="responder",
@@ -147,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
             print_table(rows, a.steps, a.pings)
             return 0 if all(r.get("ok", True) for r in rows) else 1
         if a.dut == "host":
-            rep = bench_host(a.link, a.scenario, a.steps, a.fd)
+            rep = bench_host(a.link, a.scenario, a.steps, a.fd, profile=a.profile)
         else:
             rep = bench(a.link, a.scenario, a.steps, a.responder, a.fd)
     except UserError as exc:
