@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from host.signals import INT32_MAX, quantize_one
+from host.signals import INT32_MAX, NAMES, quantize_one
 
 KEEPALIVE = 100          # periods: each REF kind at least this often (100 ms at 1 kHz)
 THRESHOLD_X = 2.0 ** -16  # m: REF_TRAJ when the device's x_d would be off by more (15 um)
@@ -70,6 +70,7 @@ class Decoder:
     vd0: int = 0
     ad: int = 0
     phi: int = 0
+    phi_ahead: int = 0
     n: int = 0
     have_traj: bool = False
     have_slope: bool = False
@@ -80,7 +81,7 @@ class Decoder:
 
     def reset(self) -> None:
         self.x0 = self.x1 = self.n_x = self.enc = 0
-        self.xd0 = self.vd0 = self.ad = self.phi = self.n = 0
+        self.xd0 = self.vd0 = self.ad = self.phi = self.phi_ahead = self.n = 0
         self.have_traj = self.have_slope = False
 
     def ref(self) -> tuple[int, int]:
@@ -98,16 +99,17 @@ class Decoder:
         self.n = 0
         self.have_traj = True
 
-    def slope(self, xddot_d16: int, phi16: int) -> None:
+    def slope(self, xddot_d16: int, phi16: int, phi_ahead16: int) -> None:
         if self.have_traj:
             self.xd0, self.vd0 = self.ref()
             self.n = 0
         self.ad = sat32(xddot_d16 << self.shifts[("REF_SLOPE", "xddot_d")])
         self.phi = sat32(phi16 << self.shifts[("REF_SLOPE", "phi")])
+        self.phi_ahead = sat32(phi_ahead16 << self.shifts[("REF_SLOPE", "phi_ahead")])
         self.have_slope = True
 
-    def sense(self, d: int, enc: int, theta16: int, thetadot16: int) -> tuple[list[int], bool]:
-        """The law inputs in contract order, and whether a valid set-point is held."""
+    def sense(self, d: int, enc: int, theta16: int, thetadot16: int) -> tuple[dict[str, int], bool]:
+        """The law inputs by name (uprise_compact_in_t), and whether a valid set-point is held."""
         q, hz = self.q, self.hz
         sh = self.shifts[("SENSE", "enc")]
         if self.n_x == 0:
@@ -125,8 +127,9 @@ class Decoder:
             self.n += d - 1
         fresh = self.have_traj and self.have_slope and self.n <= self.max_age
         x_d, xdot_d = self.ref()
-        inputs = [x, v, sat32(theta16 << self.shifts[("SENSE", "theta")]),
-                  sat32(thetadot16 << self.shifts[("SENSE", "thetadot")]), x_d, xdot_d, self.ad, self.phi]
+        inputs = {"x": x, "xdot": v, "theta": sat32(theta16 << self.shifts[("SENSE", "theta")]),
+                  "thetadot": sat32(thetadot16 << self.shifts[("SENSE", "thetadot")]), "x_d": x_d,
+                  "xdot_d": xdot_d, "xddot_d": self.ad, "phi": self.phi, "phi_ahead": self.phi_ahead}
         if self.n < 0xFFFFFF:
             self.n += 1
         return inputs, fresh
@@ -198,8 +201,10 @@ class Sender:
         return sat16(quantize_one(v, self.fq[(msg, sig)]))
 
     def step(self, k: int, x: float, theta: float, thetadot: float, x_d: float, xdot_d: float,
-             xddot_d: float, phi: float) -> tuple[list[tuple[int, bytes]], list[int]]:
-        """This period's frames (REF frames first, SENSE last) and the device's law inputs."""
+             xddot_d: float, phi: float, phi_ahead: float | None = None) -> tuple[list[tuple[int, bytes]], list[int]]:
+        """This period's frames (REF frames first, SENSE last) and the device's law inputs in
+        contract order (host/signals.py). ``phi_ahead``: the slope the preview looks at (None:
+        phi, a law without a preview)."""
         c, ids = self.codec, self.codec.ids
         frames: list[tuple[int, bytes]] = []
         if k == 0:
@@ -209,13 +214,14 @@ class Sender:
             frames.append((ids["CONTROL"], c.pack("CONTROL", cmd=1, counter=c.next_counter("CONTROL"))))
         a16 = self._q16("REF_SLOPE", "xddot_d", xddot_d)
         p16 = self._q16("REF_SLOPE", "phi", phi)
+        pa16 = self._q16("REF_SLOPE", "phi_ahead", phi if phi_ahead is None else phi_ahead)
         held = self.held16
-        if (held is None or held[1] != p16 or self.age_slope >= KEEPALIVE
+        if (held is None or held[1:] != (p16, pa16) or self.age_slope >= KEEPALIVE
                 or abs(held[0] - a16) > THRESHOLD_A * 2.0 ** self.fq[("REF_SLOPE", "xddot_d")]):
-            frames.append((ids["REF_SLOPE"], c.pack("REF_SLOPE", xddot_d=a16, phi=p16,
+            frames.append((ids["REF_SLOPE"], c.pack("REF_SLOPE", xddot_d=a16, phi=p16, phi_ahead=pa16,
                                                     counter=c.next_counter("REF_SLOPE"))))
-            self.dec.slope(a16, p16)
-            self.held16, self.age_slope = (a16, p16), 0
+            self.dec.slope(a16, p16, pa16)
+            self.held16, self.age_slope = (a16, p16, pa16), 0
         xq = quantize_one(x_d - self.x_origin, self.q["x_d"])
         vq = quantize_one(xdot_d, self.q["xdot_d"])
         ex, ev = self.dec.ref()             # what the next SENSE would extrapolate to
@@ -232,7 +238,8 @@ class Sender:
         thd16 = self._q16("SENSE", "thetadot", thetadot)
         frames.append((ids["SENSE"], c.pack("SENSE", enc=enc, theta=th16, thetadot=thd16,
                                             counter=c.next_counter("SENSE"))))
-        inputs, _fresh = self.dec.sense(1, enc, th16, thd16)
+        decoded, _fresh = self.dec.sense(1, enc, th16, thd16)
+        inputs = [decoded[name] for name in NAMES]
         self.age_traj += 1
         self.age_slope += 1
         self.ref_frames += sum(1 for i, _ in frames if i in (ids["REF_TRAJ"], ids["REF_SLOPE"]))
@@ -258,7 +265,8 @@ def closed_loop(scenario, law, codec=None, stateful_resets: bool = True) -> tupl
     k = 0
     while not loop.done:
         o = loop.observe()
-        _frames, inputs = sender.step(k, o.x, o.theta, o.thetadot, o.x_d, o.xdot_d, o.xddot_d, o.phi)
+        _frames, inputs = sender.step(k, o.x, o.theta, o.thetadot, o.x_d, o.xdot_d, o.xddot_d, o.phi,
+                                      getattr(o, "phi_ahead", None))
         tau, _flags = law.step(inputs)
         loop.advance((tau16(tau, sh) << sh) * scale)
         k += 1

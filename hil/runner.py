@@ -298,7 +298,8 @@ class Runner:
             try:
                 if self.compact:       # the sensors and set-points; the inputs the device decodes
                     frames, inputs = self.sender.step(k, obs.x, obs.theta, obs.thetadot, obs.x_d,
-                                                      obs.xdot_d, obs.xddot_d, obs.phi)
+                                                      obs.xdot_d, obs.xddot_d, obs.phi,
+                                                      getattr(obs, "phi_ahead", None))
                     tr.raw[k] = inputs
                 else:
                     raw = codec.quantise_inputs(obs)

@@ -28,7 +28,7 @@ C_MAIN = r"""
 #include <stdio.h>
 #include "uprise_proto.h"
 #include "compact.h"
-/* stdin: "R hz" | "T x_d v16" | "S a16 p16" | "N d enc th16 thd16" | "Q tau" | "F fault flags" */
+/* stdin: "R hz" | "T x_d v16" | "S a16 p16 pa16" | "N d enc th16 thd16" | "Q tau" | "F fault flags" */
 int main(void)
 {
     uprise_compact_t c;
@@ -40,13 +40,14 @@ int main(void)
             uprise_compact_reset(&c, (uint32_t)a);
         } else if (op[0] == 'T' && scanf("%ld %ld", &a, &b) == 2) {
             uprise_compact_traj(&c, (int32_t)a, (int16_t)b);
-        } else if (op[0] == 'S' && scanf("%ld %ld", &a, &b) == 2) {
-            uprise_compact_slope(&c, (int16_t)a, (int16_t)b);
+        } else if (op[0] == 'S' && scanf("%ld %ld %ld", &a, &b, &e) == 3) {
+            uprise_compact_slope(&c, (int16_t)a, (int16_t)b, (int16_t)e);
         } else if (op[0] == 'N' && scanf("%ld %ld %ld %ld", &a, &b, &e, &f) == 4) {
             uprise_compact_in_t in;
             int ok = uprise_compact_sense(&c, (uint32_t)a, (uint16_t)b, (int16_t)e, (int16_t)f, &in);
-            printf("%ld %ld %ld %ld %ld %ld %ld %ld %d\n", (long)in.x, (long)in.xdot, (long)in.theta,
-                   (long)in.thetadot, (long)in.x_d, (long)in.xdot_d, (long)in.xddot_d, (long)in.phi, ok);
+            printf("%ld %ld %ld %ld %ld %ld %ld %ld %ld %d\n", (long)in.x, (long)in.xdot, (long)in.theta,
+                   (long)in.thetadot, (long)in.x_d, (long)in.xdot_d, (long)in.xddot_d, (long)in.phi,
+                   (long)in.phi_ahead, ok);
         } else if (op[0] == 'Q' && scanf("%ld", &a) == 1) {
             printf("%d\n", (int)uprise_compact_tau((int32_t)a));
         } else if (op[0] == 'F' && scanf("%ld %ld", &a, &b) == 2) {
@@ -85,7 +86,7 @@ def _script(rng: random.Random, n: int) -> list[tuple]:
             x = rng.choice([rng.randrange(-2**31 + 1, 2**31), rng.randrange(-2**24, 2**24), 2**31 - 1, -2**31 + 1])
             ops.append(("T", x, rng.randrange(-32768, 32768)))
         elif r < 0.10:
-            ops.append(("S", rng.randrange(-32768, 32768), rng.randrange(-32768, 32768)))
+            ops.append(("S", rng.randrange(-32768, 32768), rng.randrange(-32768, 32768), rng.randrange(-32768, 32768)))
         else:
             d = 1 if rng.random() < 0.85 else rng.randrange(1, 8)
             step = rng.choice([rng.randrange(-3000, 3000), rng.randrange(-32768, 32768), 0])
@@ -106,10 +107,11 @@ def _python(ops, q, shifts) -> list[str]:
         elif op[0] == "T":
             dec.traj(op[1], op[2])
         elif op[0] == "S":
-            dec.slope(op[1], op[2])
+            dec.slope(op[1], op[2], op[3])
         else:
             inputs, ok = dec.sense(*op[1:])
-            out.append(" ".join(map(str, inputs)) + f" {int(ok)}")
+            order = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi", "phi_ahead")
+            out.append(" ".join(str(inputs[k]) for k in order) + f" {int(ok)}")
     return out
 
 
@@ -154,14 +156,14 @@ def test_velocity_and_reference_are_what_the_docs_say():
     dec.reset()
     v_true = 0.5   # m/s, 0.5 mm per period = 524.288 counts
     xs = [round(v_true * k * 1e-3 * 2**20) for k in range(6)]
-    got = [dec.sense(1, x & 0xFFFF, 0, 0)[0][1] * 2.0 ** -q["xdot"] for x in xs]
+    got = [dec.sense(1, x & 0xFFFF, 0, 0)[0]["xdot"] * 2.0 ** -q["xdot"] for x in xs]
     assert got[0] == 0.0                                    # armed at rest
     # within the difference of quantised samples: (3 + 4 + 1) half-counts over 2T = 1.9 mm/s
     assert abs(got[1] - v_true) < 2e-3 and all(abs(g - v_true) < 2e-3 for g in got[2:])
     inputs, _ = dec.sense(3, (xs[-1] + 3 * 524) & 0xFFFF, 0, 0)   # a gap of 3 periods
-    assert abs(inputs[1] * 2.0 ** -q["xdot"] - 524 / 2**20 * 1e3) < 1e-6        # (x_k - x_j) / 3T
+    assert abs(inputs["xdot"] * 2.0 ** -q["xdot"] - 524 / 2**20 * 1e3) < 1e-6        # (x_k - x_j) / 3T
     dec.traj(0, compact.sat16(round(1.0 * 2**12)))          # x_d = 0, v = 1 m/s
-    dec.slope(compact.sat16(round(2.0 * 2**12)), 0)         # a = 2 m/s^2
+    dec.slope(compact.sat16(round(2.0 * 2**12)), 0, 0)      # a = 2 m/s^2
     for n in range(0, 200, 7):
         dec.n = n
         x_d, v_d = dec.ref()
@@ -183,7 +185,9 @@ def test_sender_frames_and_bus_budget():
         frames, inputs = s.step(k, 0.001 * k, 0.01, 0.0, 0.5 * (k * 1e-3) ** 2, k * 1e-3, 1.0, 0.1)
         assert frames[-1][0] == ids["SENSE"] and len(frames[-1][1]) == 8
         counts.append(len(frames))
-        assert len(inputs) == 8
+        from host.signals import NAMES
+
+        assert len(inputs) == len(NAMES)
     assert counts[0] == 4                                   # CONTROL, REF_SLOPE, REF_TRAJ, SENSE
     assert sum(counts[1:]) / 999 < 1.05                     # a REF now and then
     sense = codec.message("SENSE").length
@@ -281,8 +285,8 @@ def test_firmware_compact_sense_without_setpoints_is_incomplete(dut):
 
 def test_firmware_compact_rejects_bad_sense_and_ref_frames(dut):
     """Wrong CRC, foreign data ID, a replayed and a far-jumping counter on SENSE: no torque,
-    each class reported; a REF_SLOPE with a non-zero reserved byte and a CONTROL that is not
-    RESET are bad frames; the next fresh SENSE runs normally."""
+    each class reported; a CONTROL that is not RESET is a bad frame; the next fresh SENSE
+    runs normally."""
     from hil.codec import e2e_protect
 
     send, replies, codec = dut
@@ -315,10 +319,6 @@ def test_firmware_compact_rejects_bad_sense_and_ref_frames(dut):
     good(5)
     e2e = replies(lambda m: type(m).__name__ == "StatusE2E" and m.counter_errors >= 2, 3.0)[-1]
     assert (e2e.crc_errors, e2e.counter_errors) == (2, 2)
-    bad = bytearray(codec.pack("REF_SLOPE", xddot_d=0, phi=0, counter=1))
-    bad[6] = 1
-    send([(codec.ids["REF_SLOPE"], e2e_protect(codec.message("REF_SLOPE"), bytes(bad), 1))])
-    replies(_status(codec.fault("BAD_FRAME")))
     good(6)
     send([(codec.ids["CONTROL"], codec.pack("CONTROL", cmd=0, counter=1))])
     replies(_status(codec.fault("BAD_FRAME")))
@@ -437,10 +437,12 @@ def test_default_classic_run_over_vcan0_is_two_frames_per_step(law_dir, tmp_path
           f"bus {bus['load_worst_pct']} % worst, {bus['load_worst_with_ref_pct']} % with the REF frames")
 
 
-@pytest.mark.parametrize("scenario", ["paper-terrain", "robust-stabilize"])
+@pytest.mark.parametrize("scenario", ["paper-stabilize", "paper-terrain"])
 def test_compiled_and_python_loops_send_the_same_compact_steps(scenario, tmp_path):
     """The engine's copy of the sender (engine.c) and hil/compact.py's: over the host port,
-    the same decoded inputs at every step, the same REF frames, the same torques."""
+    the same decoded inputs at every step, the same REF frames, the same torques. (Stateless
+    laws: a stateful one restarts its observer after a device TIMEOUT, which a pause of the
+    slower Python loop can cause; both runs are then correct but not the same trajectory.)"""
     import numpy as np
 
     from codegen.generate import generate

@@ -444,16 +444,13 @@ static void on_ref_slope(const uint8_t *data)
     uint8_t ctr = 0u;
     int16_t xddot_d = 0;
     int16_t phi = 0;
-    if (uprise_reserved_zero_ref_slope(data) == 0) {
-        app_on_bad_frame();
-        return;
-    }
+    int16_t phi_ahead = 0;
     if (compact_e2e(uprise_e2e_check_ref_slope(data, &ctr), &ctr, &g.last_ctr_slope, &g.ctr_valid_slope) == 0) {
         return;
     }
-    uprise_unpack_ref_slope(data, &crc, &hdr, &xddot_d, &phi);
+    uprise_unpack_ref_slope(data, &crc, &hdr, &xddot_d, &phi, &phi_ahead);
     g.rx_frames++;
-    uprise_compact_slope(&g.cmp, xddot_d, phi);
+    uprise_compact_slope(&g.cmp, xddot_d, phi, phi_ahead);
 }
 
 /* SENSE: decode the sensors (odometry, velocity, held set-points) and run the step. The

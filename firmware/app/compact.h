@@ -13,7 +13,7 @@
  *   x_d, xdot_d, xddot_d   x_d0 + v_d0 nT + a (nT)^2 / 2,  v_d0 + a nT,  a
  *           (n: periods from the anchor, a REF frame, to this SENSE: 0 for the SENSE right
  *           after it; counted by the SENSE counter's deltas)
- *   theta, thetadot, phi   the 16-bit values shifted to the law's formats (exact)
+ *   theta, thetadot, phi, phi_ahead   the 16-bit values shifted to the law's formats (exact)
  *
  * Every division rounds half away from zero; every result saturates to +-INT32_MAX (never
  * INT32_MIN, the law's "no value"). The harness reproduces this bit for bit (hil/compact.py;
@@ -25,7 +25,7 @@
 #include <stdint.h>
 
 typedef struct {
-    int32_t x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi;
+    int32_t x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi, phi_ahead;
 } uprise_compact_in_t;
 
 typedef struct {
@@ -34,7 +34,7 @@ typedef struct {
     int32_t x0, x1;           /* newest and previous position, Q_x */
     uint8_t n_x;              /* consecutive samples held: 0 (after reset), 1, 2 */
     uint16_t enc;             /* the newest count */
-    int32_t xd0, vd0, ad, phi; /* the set-point anchor, law formats */
+    int32_t xd0, vd0, ad, phi, phi_ahead; /* the set-point anchor, law formats */
     uint32_t n;               /* periods since the anchor (saturates) */
     uint8_t have_traj, have_slope;
 } uprise_compact_t;
@@ -90,6 +90,7 @@ static inline void uprise_compact_reset(uprise_compact_t *c, uint32_t hz)
     c->vd0 = 0;
     c->ad = 0;
     c->phi = 0;
+    c->phi_ahead = 0;
     c->n = 0u;
     c->have_traj = 0u;
     c->have_slope = 0u;
@@ -116,8 +117,8 @@ UPRISE__ONCE void uprise_compact_traj(uprise_compact_t *c, int32_t x_d, int16_t 
     c->have_traj = 1u;
 }
 
-/* REF_SLOPE: re-anchor at the current extrapolation, then the new acceleration and slope. */
-UPRISE__ONCE void uprise_compact_slope(uprise_compact_t *c, int16_t xddot_d, int16_t phi)
+/* REF_SLOPE: re-anchor at the current extrapolation, then the new acceleration and slopes. */
+UPRISE__ONCE void uprise_compact_slope(uprise_compact_t *c, int16_t xddot_d, int16_t phi, int16_t phi_ahead)
 {
     if (c->have_traj != 0u) {
         int32_t x_d = 0;
@@ -129,6 +130,7 @@ UPRISE__ONCE void uprise_compact_slope(uprise_compact_t *c, int16_t xddot_d, int
     }
     c->ad = uprise__sat32((int64_t)xddot_d * ((int64_t)1 << UPRISE_SHIFT_REF_SLOPE_XDDOT_D));
     c->phi = uprise__sat32((int64_t)phi * ((int64_t)1 << UPRISE_SHIFT_REF_SLOPE_PHI));
+    c->phi_ahead = uprise__sat32((int64_t)phi_ahead * ((int64_t)1 << UPRISE_SHIFT_REF_SLOPE_PHI_AHEAD));
     c->have_slope = 1u;
 }
 
@@ -173,6 +175,7 @@ UPRISE__ONCE int uprise_compact_sense(uprise_compact_t *c, uint32_t d, uint16_t 
     uprise__compact_ref(c, &in->x_d, &in->xdot_d);
     in->xddot_d = c->ad;
     in->phi = c->phi;
+    in->phi_ahead = c->phi_ahead;
     if (c->n < 0xFFFFFFu) {
         c->n += 1u;
     }

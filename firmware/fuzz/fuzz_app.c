@@ -67,7 +67,6 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         } else if (protect && id == UPRISE_ID_REF_TRAJ) {
             uprise_e2e_protect_ref_traj(buf, (uint8_t)(buf[1] % 15u));
         } else if (protect && id == UPRISE_ID_REF_SLOPE) {
-            buf[6] = buf[7] = 0u;
             uprise_e2e_protect_ref_slope(buf, (uint8_t)(buf[1] % 15u));
         } else if (protect && id == UPRISE_ID_CONTROL) {
             uprise_e2e_protect_control(buf, (uint8_t)(buf[1] % 15u));

@@ -177,11 +177,11 @@ static int compact_frame(uint32_t id, const uint8_t *data, uint8_t len)
         real_app_on_frame(id, data, len);
         return 1;
     }
-    if (id == UPRISE_ID_REF_SLOPE && len == 8u && data[6] == 0u && data[7] == 0u
-            && uprise_e2e_check_ref_slope(data, &ctr) == UPRISE_E2E_OK
+    if (id == UPRISE_ID_REF_SLOPE && len == 8u && uprise_e2e_check_ref_slope(data, &ctr) == UPRISE_E2E_OK
             && ctr_ok(ctr, &m.ctr_valid_c[2], &m.last_ctr_c[2], 15u, UPRISE_E2E_MAX_DELTA_P11, 0u)) {
         uprise_compact_slope(&m.cmp, (int16_t)(uint16_t)(data[2] | (data[3] << 8)),
-                             (int16_t)(uint16_t)(data[4] | (data[5] << 8)));
+                             (int16_t)(uint16_t)(data[4] | (data[5] << 8)),
+                             (int16_t)(uint16_t)(data[6] | (data[7] << 8)));
         real_app_on_frame(id, data, len);
         return 1;
     }

@@ -52,7 +52,13 @@ static uprise_compact_t g_dec;  /* the device's decoding, replayed on what we se
 static uint8_t g_ctr_c[4];      /* SENSE, REF_TRAJ, REF_SLOPE, CONTROL sender counters */
 static int32_t g_age_traj, g_age_slope;
 static int g_held_valid;
-static int16_t g_held_a, g_held_p;
+static int16_t g_held_a, g_held_p, g_held_pa;
+/* phi ahead of the robot, when the contract has it (a law with the slope preview) */
+#ifdef SIG_PHI_AHEAD
+#define COMPACT_PHI_AHEAD(in) ((in)[SIG_PHI_AHEAD])
+#else
+#define COMPACT_PHI_AHEAD(in) ((in)[SIG_PHI])
+#endif
 
 double eng_now(void)
 {
@@ -356,16 +362,18 @@ static int send_compact(eng_run_t *r, const double *in, int32_t *raw, int64_t k)
     }
     int16_t a16 = sat16q(in[SIG_XDDOT_D], UPRISE_Q_REF_SLOPE_XDDOT_D);
     int16_t p16 = sat16q(in[SIG_PHI], UPRISE_Q_REF_SLOPE_PHI);
-    if (!g_held_valid || g_held_p != p16 || g_age_slope >= r->keepalive
+    int16_t pa16 = sat16q(COMPACT_PHI_AHEAD(in), UPRISE_Q_REF_SLOPE_PHI_AHEAD);
+    if (!g_held_valid || g_held_p != p16 || g_held_pa != pa16 || g_age_slope >= r->keepalive
             || fabs((double)g_held_a - (double)a16) > r->thr_a * ldexp(1.0, UPRISE_Q_REF_SLOPE_XDDOT_D)) {
-        uprise_pack_ref_slope(d[n], 0u, 0u, a16, p16);
+        uprise_pack_ref_slope(d[n], 0u, 0u, a16, p16, pa16);
         uprise_e2e_protect_ref_slope(d[n], next_c(2));
         ids[n] = UPRISE_ID_REF_SLOPE;
         lens[n++] = (uint8_t)UPRISE_FRAME_LEN;
-        uprise_compact_slope(&g_dec, a16, p16);
+        uprise_compact_slope(&g_dec, a16, p16, pa16);
         g_held_valid = 1;
         g_held_a = a16;
         g_held_p = p16;
+        g_held_pa = pa16;
         g_age_slope = 0;
         r->ref_frames++;
     }
@@ -404,6 +412,9 @@ static int send_compact(eng_run_t *r, const double *in, int32_t *raw, int64_t k)
     raw[SIG_XDOT_D] = ci.xdot_d;
     raw[SIG_XDDOT_D] = ci.xddot_d;
     raw[SIG_PHI] = ci.phi;
+#ifdef SIG_PHI_AHEAD
+    raw[SIG_PHI_AHEAD] = ci.phi_ahead;
+#endif
     g_age_traj++;
     g_age_slope++;
     g_expect_ctr = g_reply_seq = c;

@@ -58,7 +58,7 @@ class ReferenceLink(Link):
         if can_id == ids["REF_TRAJ"]:
             self._compact.traj(vals["x_d"], vals["xdot_d"])
         elif can_id == ids["REF_SLOPE"]:
-            self._compact.slope(vals["xddot_d"], vals["phi"])
+            self._compact.slope(vals["xddot_d"], vals["phi"], vals["phi_ahead"])
         else:
             ctr = e2e_counter(c.message(can_id), data)
             d = 1 if self._sense_ctr is None else (ctr - self._sense_ctr) % 15 or 1
@@ -67,7 +67,8 @@ class ReferenceLink(Link):
             if not fresh:
                 self._out.append(c.torque_frame(ctr, 0, fault=c.fault("INCOMPLETE"), compact=True))
             else:
-                self._out.append(reference_reply(c, self.controller, dict(zip(LAW_INPUTS, inputs)), ctr, compact=True))
+                self._out.append(reference_reply(c, self.controller, {k: inputs[k] for k in LAW_INPUTS}, ctr,
+                                                 compact=True))
 
     def _send(self, frames: list[Frame]) -> None:
         """Parts are held; COMMIT / STATE_FD must pass its E2E check (a failing one is
