@@ -465,3 +465,18 @@ def test_compiled_and_python_loops_send_the_same_compact_steps(scenario, tmp_pat
         out[eng] = (runner.trace.raw[:2500].copy(), runner.trace.tau_raw[:2500].copy(), rep["compact"])
     assert np.array_equal(out["on"][0], out["off"][0]) and np.array_equal(out["on"][1], out["off"][1])
     assert out["on"][2] == out["off"][2] and out["on"][2]["ref_frames"] > 2
+
+
+def test_serial_overload_is_refused_on_a_real_line_only():
+    """A tty at 115200 baud cannot carry 1 kHz steps (27 bytes a step: 234 %): refused in one
+    line; a pty or a TCP socket (QEMU) has no line, so the same figure is only reported."""
+    from hil.commands.run import refuse_overload
+    from host.errors import UserError
+
+    bus = {"kind": "serial", "baud": 115200, "bytes_per_step": 27, "bits_per_step": 270, "load_pct": 234.38,
+           "load_worst_pct": 234.38, "profile": "compact", "line": True}
+    with pytest.raises(UserError, match=r"^the compact profile needs 234.4 % of the line worst case .* "
+                                         r"use a higher --bitrate"):
+        refuse_overload(bus)
+    refuse_overload(dict(bus, line=False))
+    refuse_overload(dict(bus, load_worst_pct=80.0))

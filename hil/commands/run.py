@@ -195,7 +195,9 @@ def bus_load(link, codec, cfg, args, profile: str = "full") -> dict | None:
             baud = int(link.ser.baudrate)
         rep = busload.step_report("serial", hz, baud,
                                   serial_bytes=req_bytes + rep_bytes)
-        rep["pty"] = str(link.url).startswith("/dev/pts/")   # no line: the figure is for a real UART
+        url = str(link.url)
+        rep["pty"] = url.startswith("/dev/pts/")   # no line: the figure is for a real UART
+        rep["line"] = not (rep["pty"] or "://" in url)   # a tty device, not a pty / TCP socket / loop://
         rep["profile"] = profile
         return rep
     return None
@@ -218,7 +220,7 @@ def add_event_traffic(bus: dict, rep: dict, codec, hz: float) -> None:
 
 def refuse_overload(bus: dict | None) -> None:
     """A configuration a real bus or line could not carry is refused before the run."""
-    if bus and bus["load_worst_pct"] > 100 and not bus.get("pty"):
+    if bus and bus["load_worst_pct"] > 100 and bus.get("line", True):
         hint = ("--profile compact or a higher --bitrate" if bus["kind"] == "can" and bus.get("profile") != "compact"
                 else "a higher --bitrate")
         raise UserError(f"the {bus.get('profile', 'full')} profile needs {bus['load_worst_pct']:.1f} % of the "
@@ -229,8 +231,8 @@ def refuse_overload(bus: dict | None) -> None:
 def _bus_text(bus: dict) -> str:
     if bus["kind"] == "serial":
         return (f"{bus['bytes_per_step']} bytes per step at {bus['baud']} baud (8N1): "
-                f"{bus['load_pct']:.1f} % of the line" + (" (a pty has no line: this is for a real UART)"
-                                                         if bus.get("pty") else ""))
+                f"{bus['load_pct']:.1f} % of the line" + (" (a pty or socket has no line: this is for a real UART)"
+                                                         if not bus.get("line", True) else ""))
     rate = f"{bus['bitrate'] / 1e3:g} kbit/s" + (f" / {bus['data_bitrate'] / 1e6:g} Mbit/s data" if bus["data_bitrate"] else "")
     text = (f"{bus['frames_per_step']} frames per step ({'+'.join(map(str, bus['frame_bytes']))} bytes), "
             f"{bus['bits_per_step_nominal']} bits nominal / {bus['bits_per_step_worst']} worst-case stuffed: "
