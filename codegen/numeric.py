@@ -732,7 +732,7 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
 
 def check_generable(cfg, arith: str) -> None:
     """The [law] options the generated law carries: boundary layer (both ariths), observer
-    (fixed). The theta_d filter and the preview are in the float reference only (the preview
+    (fixed). The theta_d filter, the tilt observer and the preview are in the float reference only (the preview
     needs the slope ahead, which no wire signal carries yet): refused, never silently dropped."""
     w = cfg.law
     if w.theta_d_bandwidth > 0:
@@ -741,6 +741,9 @@ def check_generable(cfg, arith: str) -> None:
     if w.preview > 0:
         raise ValueError("law.preview: the slope preview needs phi ahead of the robot, which no wire signal "
                          "carries; set it to 0 to generate C")
+    if w.tilt_observer_gain > 0:
+        raise ValueError("law.tilt_observer_gain: the tilt-channel observer is in the float reference only, not "
+                         "yet in the generated law (docs/robust-law.md); set it to 0 to generate C")
     if w.observer_gain > 0 and arith != "fixed":
         raise ValueError("law.observer_gain: the disturbance observer is generated in fixed point only (--arith fixed)")
 

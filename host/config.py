@@ -97,6 +97,9 @@ class Law:
     observer_limit: float = 3.0      # N m, |d_hat| is clamped here (the range the C law is sized for)
     theta_d_bandwidth: float = 0.0   # rad/s, critically damped filter of theta_s(phi) -> theta_d, dots; 0 = off
     preview: float = 0.0             # s, theta_d from the slope at x + preview * xdot_d; 0 = off
+    tilt_observer_gain: float = 0.0  # L2 of the tilt-channel torque observer, N m s/rad; 0 = off (needs observer_gain)
+    tilt_offset_limit: float = 0.1   # N m, |d_hat2 - d_hat1| is clamped here (the equilibrium mismatch is ~0.05)
+    tilt_gain: float = 0.0           # kappa, rad/(N m): theta_d += kappa (d_hat2 - d_hat1)
 
     @property
     def enabled(self) -> bool:
@@ -284,6 +287,7 @@ def validate(cfg: Config) -> None:
 
 #: largest T * omega of the discrete observer and theta_d filter (stable below 2, monotone below 1)
 MAX_STEP_GAIN = 0.5
+MAX_TILT_SHIFT = 0.25     # rad: the largest theta_d correction of the tilt observer (a fall is at 1 rad)
 MAX_PREVIEW = 2.0          # s: a longer look-ahead plans for slope the robot is nowhere near
 
 
@@ -303,6 +307,27 @@ def _law(cfg: Config) -> None:
             raise ConfigError(f"law.observer_gain: T L g1 reaches {T * hi:.3g} over the envelope (observer pole "
                               f"1 - T L g1); at most {MAX_STEP_GAIN:g}: lower it below "
                               f"{MAX_STEP_GAIN / (T * hi) * w.observer_gain:.4g}, got {w.observer_gain!r}")
+    _positive("law", w, "tilt_offset_limit")
+    _positive("law", w, "tilt_observer_gain", "tilt_gain", allow_zero=True)
+    if w.tilt_observer_gain > 0:
+        from host.model import tilt_observer_rate_range
+
+        if w.observer_gain <= 0:
+            raise ConfigError("law.tilt_observer_gain: needs the torque-channel observer (law.observer_gain > 0): "
+                              "the tilt offset is the difference of the two observers' estimates")
+        lo, hi = tilt_observer_rate_range(cfg)
+        if T * hi > MAX_STEP_GAIN:
+            raise ConfigError(f"law.tilt_observer_gain: T L2 |g2| reaches {T * hi:.3g} over the envelope (observer "
+                              f"pole 1 - T L2 |g2|); at most {MAX_STEP_GAIN:g}: lower it below "
+                              f"{MAX_STEP_GAIN / (T * hi) * w.tilt_observer_gain:.4g}, got {w.tilt_observer_gain!r}")
+        if w.tilt_offset_limit > w.observer_limit:
+            raise ConfigError(f"law.tilt_offset_limit: must not exceed law.observer_limit = {w.observer_limit!r} N m, "
+                              f"got {w.tilt_offset_limit!r}")
+        if w.tilt_gain * w.tilt_offset_limit > MAX_TILT_SHIFT:
+            raise ConfigError(f"law.tilt_gain: kappa * tilt_offset_limit = {w.tilt_gain * w.tilt_offset_limit:.3g} rad "
+                              f"(the largest theta_d shift); at most {MAX_TILT_SHIFT:g} rad, got {w.tilt_gain!r}")
+    elif w.tilt_gain > 0:
+        raise ConfigError("law.tilt_gain: needs the tilt-channel observer (law.tilt_observer_gain > 0)")
     if T * w.theta_d_bandwidth > MAX_STEP_GAIN:
         raise ConfigError(f"law.theta_d_bandwidth: T omega = {T * w.theta_d_bandwidth:.3g} (filter pole 1 - T omega); "
                           f"at most {MAX_STEP_GAIN:g}, got {w.theta_d_bandwidth!r}")

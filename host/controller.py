@@ -76,6 +76,13 @@ class StatefulLaw:
     for a disturbance d that enters with the motor torque (friction, the pulse). Forward Euler
     at the control period T; d_hat clamped to +-observer_limit, z to the range that keeps it
     so. theta_d filter: theta_f'' = w^2 (theta_r - theta_f) - 2 w theta_f', Euler, poles 1 - T w.
+
+    Tilt observer (law.tilt_observer_gain = L2; theta channel, where g2 < 0): with v = thetadot,
+        d_hat2 = z2 - L2 v,   z2' = L2 (f2 + g2 (tau + d_hat2))   =>   d_hat2' = L2 |g2| (d2 - d_hat2)
+    the torque that would explain the theta channel. A torque disturbance gives d_hat2 = d_hat1;
+    their clamped difference delta = d_hat2 - d_hat1 is a model error of the tilt equilibrium. The
+    law then uses each channel's own estimate (the SMC of the model f_i + g_i d_hat_i) and shifts
+    theta_d by kappa delta (law.tilt_gain): at rest S = 0 and e3 = O(delta^2), so e1 -> 0.
     """
 
     def __init__(self, cfg: Config, variant: str = "tss", lib=SCALAR) -> None:
@@ -93,6 +100,8 @@ class StatefulLaw:
         self.phi_b, self.L, self.dlim = w.boundary, w.observer_gain, w.observer_limit
         self.zlim = w.observer_limit + w.observer_gain * cfg.envelope.xdot
         self.wf, self.preview = w.theta_d_bandwidth, w.preview
+        self.L2, self.tlim, self.kappa = w.tilt_observer_gain, w.tilt_offset_limit, w.tilt_gain
+        self.z2lim = w.observer_limit + w.tilt_observer_gain * cfg.envelope.thetadot
         self.reset()
 
     @property
@@ -101,17 +110,17 @@ class StatefulLaw:
         return self.L > 0 or self.wf > 0
 
     def reset(self) -> None:
-        self.z = self.thf = self.thfd = None
+        self.z = self.z2 = self.thf = self.thfd = None
 
-    def torque_from(self, z, *inputs) -> float:
-        """One step's torque from a given observer state z (None: afresh), state unchanged:
-        the harness checks the C law's torque from the C law's own state."""
-        saved = (self.z, self.thf, self.thfd)
-        self.z = z
+    def torque_from(self, z, *inputs, z2=None) -> float:
+        """One step's torque from a given observer state z (and z2 with the tilt observer; None:
+        afresh), state unchanged: the harness checks the C law's torque from the C law's own state."""
+        saved = (self.z, self.z2, self.thf, self.thfd)
+        self.z, self.z2 = z, z2
         try:
             return self(*inputs)
         finally:
-            self.z, self.thf, self.thfd = saved
+            self.z, self.z2, self.thf, self.thfd = saved
 
     def _clip(self, v, lim):
         return min(max(v, -lim), lim) if self.lib is SCALAR else np.clip(v, -lim, lim)
@@ -127,6 +136,16 @@ class StatefulLaw:
             thdd_d = self.wf * self.wf * (th_r - th_d) - 2.0 * self.wf * thd_d
         else:
             th_d, thd_d, thdd_d = th_r, 0.0, 0.0
+        delta = 0.0
+        if self.L2 > 0:
+            if self.z is None:
+                self.z = -self.L * xd
+            if self.z2 is None:
+                self.z2 = self.L2 * thd
+            d_hat = self._clip(self.z + self.L * xd, self.dlim)
+            d_hat2 = self._clip(self.z2 - self.L2 * thd, self.dlim)
+            delta = self._clip(d_hat2 - d_hat, self.tlim)
+            th_d = th_d + self.kappa * delta
         a1, a2, b1, b2, rho1, rho2 = self.a1, self.a2, self.b1, self.b2, self.rho1, self.rho2
         e1, e2 = x - x_d, xd - xd_d
         e3, e4 = th - th_d, thd - thd_d
@@ -139,7 +158,12 @@ class StatefulLaw:
         kg = self.k1 * g1 + self.k2 * g2
         tsw = -(self.k1 * g1 * t2 + self.k2 * g2 * t1 + self.eta * self.switch(S / self.phi_b) + self.eps * S) / kg
         u = t1 + t2 + tsw
-        if self.L > 0:
+        if self.L2 > 0:
+            # the SMC of f_i + g_i d_hat_i: u - (k1 g1 d_hat + k2 g2 (d_hat + delta)) / kg
+            tau = self._clip(u - d_hat - self.k2 * g2 * delta / kg, self.limit)
+            self.z = self._clip(self.z - self.T * self.L * (f1 + g1 * (tau + d_hat)), self.zlim)
+            self.z2 = self._clip(self.z2 + self.T * self.L2 * (f2 + g2 * (tau + d_hat2)), self.z2lim)
+        elif self.L > 0:
             if self.z is None:
                 self.z = -self.L * xd
             d_hat = self._clip(self.z + self.L * xd, self.dlim)

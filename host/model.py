@@ -203,3 +203,14 @@ def observer_rate_range(cfg) -> tuple[float, float]:
     g1 = (k.c / k.r + b) / (k.a * k.c - b * b)
     L = cfg.law.observer_gain
     return float(L * g1.min()), float(L * g1.max())
+
+
+def tilt_observer_rate_range(cfg) -> tuple[float, float]:
+    """(min, max) of L2 |g2| over the envelope: the tilt-channel observer's error rate.
+    g2 = -(a + b/r)/det < 0 everywhere (a, b > 0 for |theta + phi| < pi/2)."""
+    k = Coeffs.of(cfg.plant)
+    psi = np.linspace(0.0, min(cfg.envelope.theta + cfg.envelope.phi, math.pi / 2), 2001)
+    b = k.mpl * np.cos(psi)
+    g2 = (k.a + b / k.r) / (k.a * k.c - b * b)
+    L2 = cfg.law.tilt_observer_gain
+    return float(L2 * g2.min()), float(L2 * g2.max())
