@@ -93,21 +93,24 @@ void uprise_claw_reset(void)
 #endif
 }
 
-/* z[i], valid[i]: the state each step started from (the float reference is checked from it). */
+/* z[2i], z[2i+1], valid[i]: the state each step started from (the float reference is checked
+ * from it): the observer's z and, with the tilt observer, z2 (else 0). */
 void uprise_claw_batch_reset(const int32_t *raw, const uint8_t *reset, size_t n, int32_t *tau, uint32_t *flags,
                              int32_t *z, uint8_t *valid)
 {
     size_t i;
     for (i = 0; i < n; i++) {
+        int32_t zz[2] = {0, 0};
         if (reset[i] != 0u) {
             uprise_claw_reset();
         }
 #ifdef UPRISE_LAW_STATEFUL
-        valid[i] = (uint8_t)uprise_law_state(&z[i]);
+        valid[i] = (uint8_t)uprise_law_state(zz);
 #else
-        z[i] = 0;
         valid[i] = 0u;
 #endif
+        z[2u * i] = zz[0];
+        z[2u * i + 1u] = zz[1];
         uprise_claw_batch(raw + 8u * i, 1u, tau + i, flags + i);
     }
 }
@@ -231,7 +234,10 @@ class Law:
         self.error_bound = self.man.error_bound_tau
         self.has_probe = bool(self.lib.uprise_claw_has_probe())
         self.stateful = bool(self.lib.uprise_claw_stateful())
-        self.q_z = int(self.manifest["observer"]["q_z"]) if self.stateful else None
+        obs = self.manifest.get("observer", {}) if self.stateful else {}
+        self.q_z = int(obs["q_z"]) if self.stateful else None
+        self.tilt = bool(obs.get("tilt", False))         # law.tilt_observer_gain: a second state word z2
+        self.q_z2 = int(obs["q_z2"]) if self.tilt else None
 
     def reset(self) -> None:
         """A stateful law's next step starts its state afresh (the firmware's safe state)."""
@@ -256,7 +262,8 @@ class Law:
     def step_batch(self, raw, reset=None, state: bool = False):
         """Rows in order. A stateful law starts afresh and also resets before every row where
         ``reset`` (N bools) is true; a stateless law's rows are independent. ``state=True``
-        (stateful law): also the observer's raw z and valid flag each row started from."""
+        (stateful law): also the observer's raw z (with the tilt observer: (N, 2), z and z2)
+        and valid flag each row started from (``state_value`` turns a row into the float law's)."""
         a = np.ascontiguousarray(raw, dtype=np.int32)
         if a.ndim != 2 or a.shape[1] != N_IN:
             raise UserError(f"step_batch: need an (N, {N_IN}) int32 array, got shape {a.shape}")
@@ -268,16 +275,26 @@ class Law:
             if r.shape != (n,):
                 raise UserError(f"step_batch: reset must have one entry per row ({n}), got shape {r.shape}")
             self.reset()
-            z = np.empty(n, dtype=np.int32)
+            z = np.empty(2 * n, dtype=np.int32)
             valid = np.empty(n, dtype=np.uint8)
             self.lib.uprise_claw_batch_reset(self.ffi.from_buffer("int32_t[]", a), self.ffi.from_buffer("uint8_t[]", r),
                                              n, self.ffi.from_buffer("int32_t[]", tau),
                                              self.ffi.from_buffer("uint32_t[]", flags),
                                              self.ffi.from_buffer("int32_t[]", z), self.ffi.from_buffer("uint8_t[]", valid))
+            z = z.reshape(n, 2) if self.tilt else z[0::2].copy()
             return (tau, flags, z, valid.astype(bool)) if state else (tau, flags)
         self.lib.uprise_claw_batch(self.ffi.from_buffer("int32_t[]", a), n,
                                    self.ffi.from_buffer("int32_t[]", tau), self.ffi.from_buffer("uint32_t[]", flags))
         return tau, flags
+
+    def state_value(self, z, valid: bool):
+        """One row of step_batch's raw state as host.controller.StatefulLaw.torque_from takes it:
+        None (the step starts afresh), z (N m) or, with the tilt observer, (z, z2)."""
+        if not valid:
+            return None
+        if self.tilt:
+            return (float(z[0]) * 2.0 ** -self.q_z, float(z[1]) * 2.0 ** -self.q_z2)
+        return float(z) * 2.0 ** -self.q_z
 
     def probe(self, fn: int, x) -> np.ndarray:
         """Evaluate internal approximation number fn (manifest order) on raw inputs x."""

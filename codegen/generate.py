@@ -206,7 +206,7 @@ def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> di
         "proof_worst_box": (d.proof_box if d.arith == "fixed" else None),   # (theta, phi) of the largest bound
         "plan": (d.plan.as_dict() if d.arith == "fixed" and d.plan else None),
         "saturating_ops": list(d.saturating),
-        **({"stateful": True, "observer": {k: v for k, v in d.observer.items() if not k.startswith("tail")}}
+        **({"stateful": True, "observer": {k: v for k, v in d.observer.items() if k not in ("head", "tail_post")}}
            if d.observer else {}),
         "probes": [{"index": i, "name": name, "kind": kind, "q_in": qi, "q_out": qo}
                    for i, (name, _fn, kind, qi, qo) in enumerate(d.probes)],

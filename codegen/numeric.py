@@ -448,6 +448,7 @@ class Design:
     proof_bound: float = float("nan")               # codegen.proof: the bound by subdivision (N m)
     proof_box: dict = field(default_factory=dict)   # its worst box in (theta, phi)
     observer: dict | None = None                    # law.observer_gain > 0: observer_design()
+    params: dict = field(default_factory=dict)      # state-derived graph inputs (tilt observer): name -> Node
 
     @property
     def qformats(self) -> dict[str, int]:
@@ -572,6 +573,14 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     sth = b.poly(st, th, "sth", "sin(theta)")
     sphi = b.poly(sph, ph, "sphi", "sin(phi)")
     thd = b.poly(tdp, ph, "thd", "theta_d(phi)")
+    head = observer_head(b, cfg, qin, q_tau) if fx and cfg.law.observer_gain > 0 else None
+    params: dict = {}
+    if head is not None and head["tilt"]:
+        # the tilt observer's offset delta (Q_tau) and theta_d shift kappa delta: computed by the
+        # head from the state, inputs to the graph with their rounding against the float law's
+        dl = params["ob_dl"] = b.param("ob_dl", -head["dl_lim"], head["dl_lim"], q_tau, err=head["dl_err"])
+        tsh = params["ob_sh"] = b.param("ob_sh", -head["sh_lim"], head["sh_lim"], head["q_sh"], err=head["sh_err"])
+        thd = b.add(thd, tsh, "thdk", doc="theta_d(phi) + kappa delta (law.tilt_gain)")
     e3 = b.sub(th, thd, "e3", doc="theta - theta_d")
 
     # ---- the two sliding surfaces -----------------------------------------------------
@@ -682,6 +691,13 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
                doc="k1 A1 + k2 A2 + W")
     N = b.add(b.add(b.mul(R1, K1, "R1K1"), b.mul(R2, K2, "R2K2"), "F"), b.mul(det, kA, "dkA"), "N",
               doc="N = k1 F1 + k2 F2 + det (k1 A1 + k2 A2 + W);  tau = -N / D")
+    H = None
+    if params:
+        # the theta channel's own estimate d_hat + delta: tau = -(N + k2 G2 delta) / D - d_hat,
+        # G2 = -(a + b/r) = det g2
+        H = b.add(b.const(k.a), b.mul(bb, b.const(1.0 / k.r), "obHb"), "obH", doc="a + b/r = -det g2")
+        N = b.sub(N, b.mul(b.mul(H, params["ob_dl"], "obHd"), b.const(g.k2), "obk2Hd"), "Nt",
+                  doc="N - k2 (a + b/r) delta (tilt observer)")
     dc = g.k1 * k.c / k.r - g.k2 * k.a
     dk = k.mpl * (g.k1 - g.k2 / k.r)
     D = b.add(b.const(dc), b.mul(cps, b.const(dk), "dkc"), "D", doc="D = k1 G1 + k2 G2 = det (k1 g1 + k2 g2)")
@@ -691,8 +707,8 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     if D.lo - D.err <= 0 <= D.hi + D.err:
         raise ValueError("D = k1 G1 + k2 G2 is not proven away from zero over the envelope")
     negD = D.hi < 0
-    obs = observer_design(b, cfg, k, qin, q_tau, R1, R2, bb, psi, psi_max, plan, polys) \
-        if fx and cfg.law.observer_gain > 0 else None
+    obs = observer_design(b, cfg, k, qin, q_tau, R1, R2, bb, psi, psi_max, plan, polys, head, H) \
+        if head is not None else None
     recip_spec = None
     limit = cfg.limits.torque
     tau_limit_raw = int(math.floor(limit * 2.0 ** q_tau))
@@ -727,12 +743,13 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
                   recip=recip_spec, n_name=n_name, r_name=r_name, q_n=q_n, q_r=q_r, tau_shift=tau_shift,
                   saturating=b.saturating, err_bound=err_bound, probes=probes,
                   float_n=N.name, float_d=D.name, tau_negate=not negD, rounding=rounding,
-                  plan=plan, inputs=inputs, out_nodes=(N, R if fx else D), limit=limit, observer=obs)
+                  plan=plan, inputs=inputs, out_nodes=(N, R if fx else D), limit=limit, observer=obs,
+                  params=params)
 
 
 def check_generable(cfg, arith: str) -> None:
     """The [law] options the generated law carries: boundary layer (both ariths), observer
-    (fixed). The theta_d filter, the tilt observer and the preview are in the float reference only (the preview
+    and tilt observer (fixed). The theta_d filter and the preview are in the float reference only (the preview
     needs the slope ahead, which no wire signal carries yet): refused, never silently dropped."""
     w = cfg.law
     if w.theta_d_bandwidth > 0:
@@ -741,28 +758,122 @@ def check_generable(cfg, arith: str) -> None:
     if w.preview > 0:
         raise ValueError("law.preview: the slope preview needs phi ahead of the robot, which no wire signal "
                          "carries; set it to 0 to generate C")
-    if w.tilt_observer_gain > 0:
-        raise ValueError("law.tilt_observer_gain: the tilt-channel observer is in the float reference only, not "
-                         "yet in the generated law (docs/robust-law.md); set it to 0 to generate C")
     if w.observer_gain > 0 and arith != "fixed":
         raise ValueError("law.observer_gain: the disturbance observer is generated in fixed point only (--arith fixed)")
 
 
+def _rshift(expr: str, sh: int) -> str:
+    return f"(({expr}) + ((int64_t)1 << {sh - 1})) >> {sh}"      # to nearest, ties up
+
+
+def _align64(name: str, q_from: int, q_to: int) -> str:
+    """int64 expression of the variable name (Q q_from) in Q q_to."""
+    if q_from == q_to:
+        return f"(int64_t){name}"
+    if q_from < q_to:
+        return f"((int64_t){name} * ((int64_t)1 << {q_to - q_from}))"
+    return f"({_rshift(f'(int64_t){name}', q_from - q_to)})"
+
+
+def _gain(v: float) -> tuple[int, int]:
+    """(raw, q) of a positive constant gain: the largest q <= 30 with raw < 2^31."""
+    q = min(fit_q(v), 30)
+    return int(round(v * 2.0 ** q)), q
+
+
+def observer_head(b: "Builder", cfg, qin: dict, q_tau: int) -> dict:
+    """The observers' estimates from the state, emitted before the law's graph (``head``).
+
+    Torque channel: d_hat = clamp(z + L xdot, +-D) (Q_tau). With the tilt observer
+    (law.tilt_observer_gain = L2) also d_hat2 = clamp(z2 - L2 thetadot, +-D), the offset
+    delta = clamp(d_hat2 - d_hat, +-Delta) (Q_tau, |.| <= Delta: the graph input ob_dl) and the
+    theta_d shift kappa delta (Q_sh, |.| <= kappa Delta: ob_sh). A fresh start (after
+    uprise_law_reset) sets z = -L xdot, z2 = L2 thetadot: d_hat = d_hat2 = 0, as the float law."""
+    w = cfg.law
+    L, D = w.observer_gain, w.observer_limit
+    zlim = D + L * cfg.envelope.xdot                     # |xdot| <= envelope.xdot (checked on entry)
+    qz = fit_q(zlim)
+    L_raw, qL = _gain(L)
+    s_lx = qin["xdot"] + qL - qz
+    tilt = w.tilt_observer_gain > 0
+    out: dict = {"L": L, "D": D, "zlim": zlim, "q_z": qz, "tilt": tilt,
+                 "zlim_raw": int(math.floor(zlim * 2.0 ** qz)), "d_raw": int(math.floor(D * 2.0 ** q_tau))}
+    shifts = [("L xdot", s_lx)]
+    # d_hat's error against the exact z + L xdot at the same raw inputs: the rounding of L xdot
+    # to Q_z (half an LSB) and of the constant L, then the shift to Q_tau
+    out["d_err"] = 0.5 * 2.0 ** -qz + abs(L_raw / 2.0 ** qL - L) * cfg.envelope.xdot \
+        + (0.5 * 2.0 ** -q_tau if q_tau < qz else 0.0)
+    d_raw = out["d_raw"]
+    lines = [f"const int64_t ob_lx = {_rshift(f'(int64_t)in->xdot * (int64_t){c_int(L_raw)}', s_lx)};   /* L xdot, Q{qz} */"]
+    if tilt:
+        L2, dl_lim, kappa = w.tilt_observer_gain, w.tilt_offset_limit, w.tilt_gain
+        z2lim = D + L2 * cfg.envelope.thetadot
+        qz2 = fit_q(z2lim)
+        L2_raw, qL2 = _gain(L2)
+        s_lt = qin["thetadot"] + qL2 - qz2
+        shifts.append(("L2 thetadot", s_lt))
+        lines.append(f"const int64_t ob_lt = {_rshift(f'(int64_t)in->thetadot * (int64_t){c_int(L2_raw)}', s_lt)};"
+                     f"   /* L2 thetadot, Q{qz2} */")
+        d2_err = 0.5 * 2.0 ** -qz2 + abs(L2_raw / 2.0 ** qL2 - L2) * cfg.envelope.thetadot \
+            + (0.5 * 2.0 ** -q_tau if q_tau < qz2 else 0.0)
+        dl_err = out["d_err"] + d2_err                     # clamps are 1-Lipschitz
+        sh_lim = kappa * dl_lim
+        q_sh = fit_q(sh_lim + 1e-6)
+        if kappa > 0:
+            k_raw, qk = _gain(kappa)
+            s_k = q_tau + qk - q_sh
+            shifts.append(("kappa delta", s_k))
+            sh_err = 0.5 * 2.0 ** -q_sh + abs(k_raw / 2.0 ** qk - kappa) * dl_lim + kappa * dl_err
+            sh_expr = f"(int32_t)({_rshift(f'(int64_t)ob_dl * (int64_t){c_int(k_raw)}', s_k)})"
+        else:
+            sh_err, sh_expr = 0.0, "0"
+        out.update({"L2": L2, "z2lim": z2lim, "q_z2": qz2, "z2lim_raw": int(math.floor(z2lim * 2.0 ** qz2)),
+                    "dl_lim": dl_lim, "dl_raw": int(math.floor(dl_lim * 2.0 ** q_tau)), "dl_err": dl_err,
+                    "kappa": kappa, "q_sh": q_sh, "sh_lim": sh_lim, "sh_err": sh_err, "d2_err": d2_err})
+    for name, sh in shifts:
+        if not 1 <= sh <= 62:
+            raise ValueError(f"observer: shift of {name} is {sh}, outside 1..62")
+    lines += ["if (uprise_obs_valid == 0u) {",
+              "    uprise_obs_z = (int32_t)(-ob_lx);   /* fresh start: d_hat = 0 */"]
+    if tilt:
+        lines.append("    uprise_obs_z2 = (int32_t)ob_lt;   /* d_hat2 = 0 */")
+    lines += ["    uprise_obs_valid = 1u;",
+              "    flags |= UPRISE_FLAG_FRESH;   /* tells the harness where the device reset */",
+              "}"]
+
+    def clamped(var: str, expr: str, lim: int, what: str) -> list[str]:
+        return [f"int64_t {var} = {expr};   /* {what} */",
+                f"if ({var} > {lim}) {{", f"    {var} = {lim};", f"}} else if ({var} < -{lim}) {{",
+                f"    {var} = -{lim};", "}"]
+    lines += clamped("ob_d", _align64("((int64_t)uprise_obs_z + ob_lx)", qz, q_tau).replace("(int64_t)((int64_t)", "((int64_t)"),
+                     d_raw, f"d_hat = z + L xdot, Q{q_tau}")
+    if tilt:
+        lines += clamped("ob_d2", _align64("((int64_t)uprise_obs_z2 - ob_lt)", out["q_z2"], q_tau).replace("(int64_t)((int64_t)", "((int64_t)"),
+                         d_raw, f"d_hat2 = z2 - L2 thetadot, Q{q_tau}")
+        lines += clamped("ob_dl64", "ob_d2 - ob_d", out["dl_raw"], f"delta = d_hat2 - d_hat, Q{q_tau}")
+        lines += [f"const int32_t ob_dl = (int32_t)ob_dl64;",
+                  f"const int32_t ob_sh = {sh_expr};   /* kappa delta = {out['kappa']:g} delta, Q{out['q_sh']} */"]
+    out["head"] = lines
+    return out
+
+
 def observer_design(b: "Builder", cfg, k, qin: dict, q_tau: int, R1: Node, R2: Node, bb: Node, psi: Node,
-                    psi_max: float, plan, polys: list) -> dict:
-    """The torque-channel disturbance observer of host.controller.StatefulLaw in fixed point.
+                    psi_max: float, plan, polys: list, head: dict, H: Node | None = None) -> dict:
+    """The torque-channel disturbance observer of host.controller.StatefulLaw in fixed point
+    (and the tilt observer with law.tilt_observer_gain).
 
     State z (static in the C law), |z| <= zlim = D + L xdot_max (clamped). Per step:
-        d_hat = clamp(z + L xdot, +-D)                        (Q_tau)
+        d_hat = clamp(z + L xdot, +-D)                        (Q_tau, observer_head)
         tau   = clip(-N/D_sw - d_hat, +-limit)
         z    <- clamp(z - T L (P + G (tau + d_hat)) / det, +-zlim)
     with P = c R1 - b R2, G = c/r + b (so that f1 + g1 u = (P + G u)/det) and 1/det a
     polynomial in psi (det = a c - m_p^2 l^2 cos^2 psi is in [a c - (m_p l)^2, a c]: no
-    division). Every format below is the largest that holds its proven range; the C lines
-    are emitted by the template after the torque (``tail``)."""
+    division). The tilt observer's z2, |z2| <= z2lim = D + L2 thetadot_max (clamped):
+        z2   <- clamp(z2 + T L2 (Q - H (tau + d_hat2)) / det, +-z2lim)
+    with Q = a R2 - b R1, H = a + b/r (f2 + g2 u = (Q - H u)/det). Every format below is the
+    largest that holds its proven range; the C lines are emitted after the torque (``tail``)."""
     w = cfg.law
     L, D, T = w.observer_gain, w.observer_limit, cfg.rate.control_dt
-    zlim = D + L * cfg.envelope.xdot                     # |xdot| <= envelope.xdot (checked on entry)
     u_max = cfg.limits.torque + D
     cR1 = b.mul(R1, b.const(k.c), "obcR1")
     bR2 = b.mul(bb, R2, "obbR2")
@@ -773,77 +884,54 @@ def observer_design(b: "Builder", cfg, k, qin: dict, q_tau: int, R1: Node, R2: N
                               lambda p: 1.0 / (ac - m2 * np.cos(p) ** 2), -psi_max, psi_max, "even", plan.poly)
     polys.append(spec)
     idet = b.requant(b.poly(spec, psi, "idet0", "1/det"), "idet", doc="1/det (observer)")
-    qz = fit_q(zlim)
-    qx = qin["xdot"]
-    qL = min(fit_q(L), 30)
-    L_raw = int(round(L * 2.0 ** qL))
-    s_lx = qx + qL - qz
-    acc_max = max(abs(P.lo), abs(P.hi)) + P.err + (max(abs(G.lo), abs(G.hi)) + G.err) * u_max
-    q_acc = fit_q(acc_max)
-    xm_max = acc_max * (max(abs(idet.lo), abs(idet.hi)) + idet.err)
-    q_xm = fit_q(xm_max)
-    TL = T * L
-    q_tl = fit_q(TL, cap=62)
-    q_tl = min(q_tl, 62 - 31)                              # TL_raw * xm stays within int64 with margin
-    while TL * 2.0 ** q_tl >= 2.0 ** 31:
-        q_tl -= 1
-    tl_raw = int(round(TL * 2.0 ** q_tl))
-    s_acc_g = G.q + q_tau - q_acc
-    s_xm = q_acc + idet.q - q_xm
-    s_dz = q_xm + q_tl - qz
-    for name, sh in (("L xdot", s_lx), ("G u", s_acc_g), ("acc / det", s_xm), ("T L xm", s_dz)):
-        if not 1 <= sh <= 62:
-            raise ValueError(f"observer: shift of {name} is {sh}, outside 1..62")
+    idet_max = max(abs(idet.lo), abs(idet.hi)) + idet.err
 
-    def rshift(expr: str, sh: int) -> str:
-        return f"(({expr}) + ((int64_t)1 << {sh - 1})) >> {sh}"      # to nearest, ties up
+    def update(var: str, zq: int, zlim_raw: int, gain: float, A: Node, Gn: Node, sign_g: str, d_var: str,
+               sign_z: str, tag: str) -> tuple[list[str], dict]:
+        """z <- clamp(z sign_z T gain (A sign_g Gn (tau + d)) / det): lines and formats."""
+        acc_max = max(abs(A.lo), abs(A.hi)) + A.err + (max(abs(Gn.lo), abs(Gn.hi)) + Gn.err) * u_max
+        q_acc = fit_q(acc_max)
+        xm_max = acc_max * idet_max
+        q_xm = fit_q(xm_max)
+        TG = T * gain
+        q_tl = min(fit_q(TG, cap=62), 62 - 31)          # TG_raw * xm stays within int64 with margin
+        while TG * 2.0 ** q_tl >= 2.0 ** 31:
+            q_tl -= 1
+        tl_raw = int(round(TG * 2.0 ** q_tl))
+        s_acc_g = Gn.q + q_tau - q_acc
+        s_xm = q_acc + idet.q - q_xm
+        s_dz = q_xm + q_tl - zq
+        for name, sh in ((f"{tag} G u", s_acc_g), (f"{tag} acc / det", s_xm), (f"{tag} T L xm", s_dz)):
+            if not 1 <= sh <= 62:
+                raise ValueError(f"observer: shift of {name} is {sh}, outside 1..62")
+        lines = [
+            "{",
+            f"    const int64_t {tag}_u = (int64_t)out->tau + {d_var};   /* tau + d, Q{q_tau}, |.| <= {u_max:g} N m */",
+            f"    const int64_t {tag}_acc = {_align64(A.name, A.q, q_acc)} {sign_g} ({_rshift(f'(int64_t){Gn.name} * {tag}_u', s_acc_g)});"
+            f"   /* Q{q_acc}, |.| <= {acc_max:.4g} */",
+            f"    const int64_t {tag}_xm = {_rshift(f'{tag}_acc * (int64_t){idet.name}', s_xm)};   /* model acceleration, Q{q_xm} */",
+            f"    int64_t {tag}_z = (int64_t){var} {sign_z} ({_rshift(f'{tag}_xm * (int64_t){c_int(tl_raw)}', s_dz)});   /* T L = {TG:g}: Q{q_tl} */",
+            f"    if ({tag}_z > {zlim_raw}) {{", f"        {tag}_z = {zlim_raw};", f"    }} else if ({tag}_z < -{zlim_raw}) {{",
+            f"        {tag}_z = -{zlim_raw};", "    }",
+            f"    {var} = (int32_t){tag}_z;",
+            "}",
+        ]
+        return lines, {"q_acc": q_acc, "q_xm": q_xm, "q_tl": q_tl, "acc_max": acc_max, "xm_max": xm_max}
 
-    def align(name: str, q_from: int, q_to: int) -> str:
-        if q_from == q_to:
-            return f"(int64_t){name}"
-        if q_from < q_to:
-            return f"((int64_t){name} * ((int64_t)1 << {q_to - q_from}))"
-        return f"({rshift(f'(int64_t){name}', q_from - q_to)})"
-
-    zlim_raw = int(math.floor(zlim * 2.0 ** qz))
-    d_raw = int(math.floor(D * 2.0 ** q_tau))
-    lx = f"{rshift(f'(int64_t)in->xdot * (int64_t){c_int(L_raw)}', s_lx)}"
-    # d_hat in Q_tau from z + L xdot in Q_z (|z + L xdot| <= 2 zlim: int64)
-    dsum = "((int64_t)uprise_obs_z + ob_lx)"
-    if q_tau >= qz:
-        dexpr = f"({dsum} * ((int64_t)1 << {q_tau - qz}))" if q_tau > qz else dsum
-    else:
-        dexpr = f"({rshift(dsum, qz - q_tau)})"
-    tail_pre = [
-        f"const int64_t ob_lx = {lx};   /* L xdot, Q{qz} */",
-        "if (uprise_obs_valid == 0u) {",
-        "    uprise_obs_z = (int32_t)(-ob_lx);   /* fresh start: d_hat = 0 */",
-        "    uprise_obs_valid = 1u;",
-        "    flags |= UPRISE_FLAG_FRESH;   /* tells the harness where the device reset */",
-        "}",
-        f"int64_t ob_d = {dexpr};   /* d_hat, Q{q_tau} */",
-    ]
-    tail_pre += [f"if (ob_d > {d_raw}) {{", f"    ob_d = {d_raw};", f"}} else if (ob_d < -{d_raw}) {{",
-                 f"    ob_d = -{d_raw};", "}"]
-    tail_post = [
-        "{",
-        f"    const int64_t ob_u = (int64_t)out->tau + ob_d;   /* tau + d_hat, Q{q_tau}, |.| <= {u_max:g} N m */",
-        f"    const int64_t ob_acc = {align(P.name, P.q, q_acc)} + ({rshift(f'(int64_t){G.name} * ob_u', s_acc_g)});"
-        f"   /* P + G u, Q{q_acc}, |.| <= {acc_max:.4g} */",
-        f"    const int64_t ob_xm = {rshift(f'ob_acc * (int64_t){idet.name}', s_xm)};   /* (P + G u) / det = model xddot, Q{q_xm} */",
-        f"    int64_t ob_z = (int64_t)uprise_obs_z - ({rshift(f'ob_xm * (int64_t){c_int(tl_raw)}', s_dz)});   /* T L = {TL:g}: Q{q_tl} */",
-        f"    if (ob_z > {zlim_raw}) {{", f"        ob_z = {zlim_raw};", f"    }} else if (ob_z < -{zlim_raw}) {{",
-        f"        ob_z = -{zlim_raw};", "    }",
-        "    uprise_obs_z = (int32_t)ob_z;",
-        "}",
-    ]
-    # d_hat's error against the exact z + L xdot at the same raw inputs: the rounding of L xdot
-    # to Q_z (half an LSB, L is exact in Q_L when it is a short binary number) and of the
-    # constant L, then the shift to Q_tau
-    d_err = 0.5 * 2.0 ** -qz + abs(L_raw / 2.0 ** qL - L) * cfg.envelope.xdot + (0.5 * 2.0 ** -q_tau if q_tau < qz else 0.0)
-    return {"L": L, "D": D, "zlim": zlim, "q_z": qz, "q_acc": q_acc, "q_xm": q_xm, "q_tl": q_tl,
-            "acc_max": acc_max, "xm_max": xm_max, "zlim_raw": zlim_raw, "d_raw": d_raw, "d_err": d_err,
-            "tail_pre": tail_pre, "tail_post": tail_post, "det_poly_err": spec.approx_err}
+    tail_post, fm = update("uprise_obs_z", head["q_z"], head["zlim_raw"], L, P, G, "+", "ob_d", "-", "ob")
+    out = {k_: v for k_, v in head.items() if k_ != "head"}
+    out.update(fm)
+    if head["tilt"]:
+        aR2 = b.mul(R2, b.const(k.a), "obaR2")
+        bR1 = b.mul(bb, R1, "obbR1")
+        Qn = b.requant(b.sub(aR2, bR1, "obQ0"), "obQ", doc="a R2 - b R1 (tilt observer)")
+        Hn = b.requant(H, "obHq", doc="a + b/r (tilt observer)")
+        t2, fm2 = update("uprise_obs_z2", head["q_z2"], head["z2lim_raw"], w.tilt_observer_gain, Qn, Hn, "-",
+                         "ob_d2", "+", "ob2")
+        tail_post += t2
+        out.update({f"tilt_{k_}": v for k_, v in fm2.items()})
+    out.update({"head": head["head"], "tail_post": tail_post, "det_poly_err": spec.approx_err})
+    return out
 
 
 # ---- float32 variants of the table helpers (same segmentation, float tables) -----------

@@ -101,7 +101,7 @@ class Replay:
         a = [self.node(x, box, memo) for x in n.args]
         op = n.op
         if op == "in":
-            V, E = iv.mpf(list(box[n.name])), 0.0
+            V, E = iv.mpf(list(box[n.name])), n.err      # wire inputs: exact; state-derived params: their rounding
         elif op == "const":
             V, E = iv.mpf(n.const), 0.0
         elif op in ("add", "sub"):
@@ -196,7 +196,7 @@ class Replay:
 
 
 def full_box(d: Design) -> dict:
-    return {name: (n.lo, n.hi) for name, n in d.inputs.items()}
+    return {name: (n.lo, n.hi) for name, n in {**d.inputs, **d.params}.items()}
 
 
 @dataclass

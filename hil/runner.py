@@ -408,7 +408,7 @@ class Runner:
         if self.law.claw is not None and self.opt.check_cffi and len(idx):
             if resets is not None and self.law.claw.stateful:
                 exp_tau, exp_flags, zr, zv = self.law.claw.step_batch(raw, resets, state=True)
-                z_c = [float(v) * 2.0 ** -self.law.claw.q_z if ok_ else None for v, ok_ in zip(zr.tolist(), zv.tolist())]
+                z_c = [self.law.claw.state_value(v, ok_) for v, ok_ in zip(zr.tolist(), zv.tolist())]
             else:
                 exp_tau, exp_flags = self.law.claw.step_batch(raw)
             exp_flags = (exp_flags & 0xFF).astype(np.uint8)

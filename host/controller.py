@@ -112,11 +112,12 @@ class StatefulLaw:
     def reset(self) -> None:
         self.z = self.z2 = self.thf = self.thfd = None
 
-    def torque_from(self, z, *inputs, z2=None) -> float:
-        """One step's torque from a given observer state z (and z2 with the tilt observer; None:
-        afresh), state unchanged: the harness checks the C law's torque from the C law's own state."""
+    def torque_from(self, z, *inputs) -> float:
+        """One step's torque from a given observer state z (with the tilt observer the pair
+        (z, z2); None: afresh), state unchanged: the harness checks the C law's torque from the
+        C law's own state (codegen.claw.CLaw.state_value)."""
         saved = (self.z, self.z2, self.thf, self.thfd)
-        self.z, self.z2 = z, z2
+        self.z, self.z2 = z if isinstance(z, tuple) else (z, None)
         try:
             return self(*inputs)
         finally:

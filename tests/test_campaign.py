@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
 import pytest
 
 from host.campaign import PARAMS, Variant, corners, monte_carlo, run_campaign, run_variant, summarise
+from host.config import CONFIG_DIR
 from host.errors import UserError
 
 
@@ -24,13 +26,30 @@ def test_monte_carlo_draws_are_seeded_and_within_the_spread():
     assert all(0.8 <= v <= 1.2 for _, sc in a for v in sc.values())
 
 
-def test_variant_changes_the_plant_not_the_controller():
+def test_variant_changes_the_plant_not_the_controller(tmp_path):
     nominal = run_variant("robust-stabilize", None, Variant("n", tuple((p, 1.0) for p in PARAMS), "dissipative"))
-    heavy = run_variant("robust-stabilize", None, Variant("h", (("m_p", 1.2), ("m_w", 0.8)), "dissipative"))
+    heavy = Variant("h", (("m_p", 1.2), ("m_w", 0.8)), "dissipative")
     assert nominal["metrics"]["settling_time_x"] <= 2.0          # the shipped design, nominal plant
-    # m_p up, m_w down: theta_s of the real plant is below the law's nominal theta_d: the
-    # steady offset of docs/robust-law.md ("what is not met")
-    assert abs(heavy["metrics"]["steady_x_error"]) > 0.02 > abs(nominal["metrics"]["steady_x_error"])
+    # m_p up, m_w down: theta_s of the real plant is below the law's nominal theta_d. Without
+    # the tilt observer that leaves a steady offset (docs/robust-law.md, "tilt observer");
+    # with it (robust.toml) the offset goes
+    off = tmp_path / "robust-no-tilt.toml"
+    off.write_text(re.sub(r"^tilt_(observer_gain|gain) = .*$", r"tilt_\1 = 0.0",
+                          (CONFIG_DIR / "robust.toml").read_text(), flags=re.M))
+    without = run_variant("robust-stabilize", str(off), heavy)["metrics"]
+    with_tilt = run_variant("robust-stabilize", None, heavy)["metrics"]
+    assert abs(without["steady_x_error"]) > 0.02 > 0.002 > abs(with_tilt["steady_x_error"])
+    assert abs(nominal["metrics"]["steady_x_error"]) < 0.002
+    assert with_tilt["settling_time_x"] <= 2.5 and without["settling_time_x"] is None
+
+
+def test_corners_campaign_meets_every_target():
+    """The issue's robustness targets on robust-stabilize: every +-20 % corner, both friction
+    models (settles <= 2.5 s, dip >= -0.17 rad, peak torque <= 5 N m, peak tilt < 1 rad)."""
+    rep = run_campaign("robust-stabilize", use_corners=True, frictions=("dissipative", "as-printed"))
+    s = rep["summary"]
+    assert s["runs"] == 64 and s["fell"] == 0
+    assert s["all_met"], {k: (t["met"], t["worst"], t["worst_run"]) for k, t in s["targets"].items()}
 
 
 def test_summary_counts_and_worst_case():

@@ -63,13 +63,17 @@ def test_c_torque_from_its_own_state_is_within_the_proven_bound(law):
     assert valid[1:].all() and not valid[0]
     ref = make_controller(ROBUST).scalar
     phys = law.dequantize(raw)
-    zf = z.astype(float) * 2.0 ** -law.q_z
-    err = [abs(law.dequantize_tau(int(t)) - ref.torque_from(float(zz) if v else None, *p))
-           for t, zz, v, p in zip(tau[::7], zf[::7], valid[::7], phys[::7])]
+    assert law.tilt and z.shape == (len(raw), 2)
+    err = [abs(law.dequantize_tau(int(t)) - ref.torque_from(law.state_value(zz, v), *p))
+           for t, zz, v, p in zip(tau[::7], z[::7], valid[::7], phys[::7])]
     assert max(err) <= law.error_bound
-    # the observer really works in the C law: |d_hat| reaches the friction + pulse level
-    d_hat = zf + 10.0 * phys[:, 1]
-    assert np.max(np.abs(d_hat)) > 1.5
+    # the observers really work in the C law: |d_hat| reaches the friction + pulse level, and
+    # the tilt observer's d_hat2 follows it (the nominal plant: they agree within the clamp)
+    w = ROBUST.law
+    d_hat = z[:, 0] * 2.0 ** -law.q_z + w.observer_gain * phys[:, 1]
+    d_hat2 = z[:, 1] * 2.0 ** -law.q_z2 - w.tilt_observer_gain * phys[:, 3]
+    assert np.max(np.abs(d_hat)) > 1.5 and np.max(np.abs(d_hat2)) > 1.5
+    assert np.max(np.abs(d_hat2 - d_hat)[valid]) < w.tilt_offset_limit
 
 
 @pytest.mark.parametrize("scenario", ["robust-stabilize", "robust-terrain"])
