@@ -48,11 +48,36 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def _run(law_dir: Path) -> subprocess.CompletedProcess:
+# A stateful law against the float law, in the sanitized build: robust-stabilize's inputs, each
+# step's torque from the C law's own state (torque and tilt observers) within the proven bound.
+STATEFUL_SCRIPT = textwrap.dedent("""
+    import sys, numpy as np
+    from pathlib import Path
+    from codegen.claw import Law, build
+    from host.config import load_config
+    from host.controller import make_controller
+    from host.scenario import load_scenario
+    from host.sim import simulate
+    law_dir, cfg_path = sys.argv[1], sys.argv[2]
+    law = Law(build(law_dir, sanitize=True), Path(law_dir))
+    cfg = load_config(cfg_path)
+    tr = simulate(load_scenario("robust-stabilize", config=cfg))
+    cols = [tr[c] for c in ("x", "xdot", "theta_meas", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")]
+    raw = law.quantize(np.stack(cols, 1))
+    tau, _flags, z, valid = law.step_batch(raw, state=True)
+    ref = make_controller(cfg).scalar
+    err = max(abs(law.dequantize_tau(int(t)) - ref.torque_from(law.state_value(zz, v), *p))
+              for t, zz, v, p in zip(tau, z, valid, law.dequantize(raw)))
+    assert law.tilt and err <= law.error_bound, (err, law.error_bound)
+    print("SANITIZED-OK", err)
+""")
+
+
+def _run(law_dir: Path, script: str = SCRIPT, *args: str) -> subprocess.CompletedProcess:
     build(law_dir, sanitize=True)     # compile here, import in the preloaded child
     env = sanitizer_env()
     env["PYTHONPATH"] = str(ROOT)
-    return subprocess.run([sys.executable, "-c", SCRIPT, str(law_dir)], env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-c", script, str(law_dir), *args], env=env, capture_output=True,
                           text=True, timeout=300)
 
 
@@ -66,14 +91,18 @@ def test_law_under_sanitizers(tmp_path, arith):
 
 
 def test_stateful_law_under_sanitizers(tmp_path):
-    """robust.toml: the observer's state carries across the rows of every batch above (random
-    and edge inputs drive z into its clamps), plus resets in the middle."""
+    """robust.toml: the observers' state carries across the rows of every batch above (random
+    and edge inputs drive z and z2 into their clamps), plus resets in the middle; then the
+    sanitized law against the float law from its own state."""
     from codegen.generate import generate
     from host.config import CONFIG_DIR
 
     d = generate(load_config(CONFIG_DIR / "robust.toml"), tmp_path / "robust", "fixed", proto=False)
     assert "UPRISE_LAW_STATEFUL" in (d / "uprise_law.h").read_text()
+    assert "UPRISE_LAW_STATE_WORDS 2" in (d / "uprise_law.h").read_text()      # z and the tilt observer's z2
     r = _run(d)
+    assert r.returncode == 0 and "SANITIZED-OK" in r.stdout, r.stderr[-3000:]
+    r = _run(d, STATEFUL_SCRIPT, str(CONFIG_DIR / "robust.toml"))
     assert r.returncode == 0 and "SANITIZED-OK" in r.stdout, r.stderr[-3000:]
 
 

@@ -61,6 +61,16 @@ def test_boundary_layer_changes_the_switching_term():
     ({"preview": 3.0}, r"^law\.preview: at most 2 s, got 3\.0$"),
     ({"preview": "0.3"}, r"^law\.preview: must be a number"),
     ({"gain": 1.0}, r"^law\.gain: unknown field"),
+    ({"tilt_observer_gain": 1.0}, r"^law\.tilt_observer_gain: needs the torque-channel observer"),
+    ({"observer_gain": 10.0, "tilt_observer_gain": -1.0}, r"^law\.tilt_observer_gain: must be non-negative"),
+    ({"observer_gain": 10.0, "tilt_observer_gain": 20.0}, r"^law\.tilt_observer_gain: T L2 \|g2\| reaches .* at most 0\.5"),
+    ({"observer_gain": 10.0, "tilt_observer_gain": 1.0, "tilt_offset_limit": 0.0},
+     r"^law\.tilt_offset_limit: must be positive"),
+    ({"observer_gain": 10.0, "tilt_observer_gain": 1.0, "tilt_offset_limit": 5.0},
+     r"^law\.tilt_offset_limit: must not exceed law\.observer_limit"),
+    ({"observer_gain": 10.0, "tilt_observer_gain": 1.0, "tilt_gain": 5.0},
+     r"^law\.tilt_gain: kappa \* tilt_offset_limit = 0\.5 rad"),
+    ({"observer_gain": 10.0, "tilt_gain": 1.0}, r"^law\.tilt_gain: needs the tilt-channel observer"),
 ])
 def test_bad_law_fields(law, message):
     with pytest.raises(ConfigError, match=message):
@@ -89,6 +99,55 @@ def _constant_disturbance_run(cfg, d):
 def test_observer_estimates_a_constant_torque_disturbance():
     assert _constant_disturbance_run(ROBUST, 0.7) == pytest.approx(0.7, abs=2e-3)
     assert _constant_disturbance_run(ROBUST, -0.4) == pytest.approx(-0.4, abs=2e-3)
+
+
+def _tilt_run(cfg, d, plant=None, duration=3.0):
+    """The tilt observer after a run with a constant torque disturbance d (friction-free, no
+    noise), on the nominal plant or a varied one: (d_hat, d_hat2) of the step after the last."""
+    sc = load_scenario("robust-stabilize", config=cfg)
+    sc = dataclasses.replace(sc, friction="none", noise_std=0.0,
+                             disturbances=(type(sc.disturbances[0])(0.0, 100.0, d),), duration=duration)
+    law = make_law(cfg)
+    loop = ClosedLoop(sc, plant=plant)
+    run_loop(loop, lambda o: law(*o.law_inputs(), o.phi_ahead))
+    xd, thd = loop.state[1], loop.state[3]
+    return law.z + law.L * xd, law.z2 - law.L2 * thd
+
+
+def test_tilt_observer_agrees_with_the_torque_observer_on_the_nominal_plant():
+    """A torque disturbance enters both channels alike: d_hat2 = d_hat = d, delta = 0, and the
+    law is the torque observer's (theta_d unshifted)."""
+    for d in (0.7, -0.4):
+        d1, d2 = _tilt_run(ROBUST, d)
+        assert d1 == pytest.approx(d, abs=2e-3) and d2 == pytest.approx(d, abs=2e-3)
+        assert abs(d2 - d1) < 1e-3
+
+
+def test_tilt_observer_sees_the_equilibrium_model_error():
+    """m_p up, m_w down (a +-20 % corner): the real theta_s is 0.04 rad below the law's; at rest
+    the two observers differ by h(theta) = f2/g2 - f1/g1 (the nominal model's imbalance), and
+    kappa times it is the tilt error, so the robot stops on x_d (docs/robust-law.md)."""
+    from host.model import equilibrium
+
+    plant = dataclasses.replace(ROBUST.plant, m_p=ROBUST.plant.m_p * 1.2, m_w=ROBUST.plant.m_w * 0.8)
+    d1, d2 = _tilt_run(ROBUST, 0.0, plant, duration=6.0)
+    th_real = equilibrium(plant, math.radians(10))[0]
+    th_nom = equilibrium(ROBUST.plant, math.radians(10))[0]
+    delta = d2 - d1
+    assert 0.02 < abs(delta) < ROBUST.law.tilt_offset_limit                  # inside the clamp
+    assert th_nom + ROBUST.law.tilt_gain * delta == pytest.approx(th_real, abs=3e-3)
+
+
+def test_tilt_observer_state_is_clamped_and_reset():
+    law = make_law(ROBUST)
+    no_tilt = make_law(ROBUST.replace(law={"tilt_observer_gain": 0.0, "tilt_gain": 0.0}))
+    s = (0.0, 0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.17)
+    assert law(*s) == no_tilt(*s)                        # fresh start: d_hat2 = d_hat = 0, delta = 0
+    law.z2 = 1e3
+    law(*s)
+    assert abs(law.z2) <= law.z2lim == pytest.approx(3.0 + 1.38 * ROBUST.envelope.thetadot)
+    law.reset()
+    assert law.z is None and law.z2 is None
 
 
 def test_observer_estimate_is_clamped():
