@@ -80,11 +80,15 @@ def _scenario(scenario: str, config: str | None):
 
 def run_variant(scenario: str, config: str | None, variant: Variant, law: str = "float") -> dict:
     """One closed loop of the scenario on the varied plant; its metrics (or how it ended)."""
+    return run_on(_scenario(scenario, config), variant, law)
+
+
+def run_on(sc, variant: Variant, law: str = "float") -> dict:
+    """run_variant on a loaded scenario (its configuration may be built in memory: host.tune)."""
     from host import metrics
     from host.controller import StatefulLaw, make_controller
     from host.sim import ClosedLoop, PlantLeftDomain, run_loop
 
-    sc = _scenario(scenario, config)
     plant = dataclasses.replace(sc.config.plant, **{p: getattr(sc.config.plant, p) * f for p, f in variant.scale})
     loop = ClosedLoop(sc, plant=plant, friction=variant.friction)
     if law == "float":

@@ -4,6 +4,9 @@
           robust-terrain (float reference, process pool) and prints every candidate with its
           metrics, marking those that meet the issue's targets; the one with the largest
           worst-case margin (min over targets of 1 - value/target) is printed last.
+--search-tilt  the tilt observer's grid (law.tilt_*, with the boundary layer) around the
+          shipped configuration: the nominal targets above plus the +-20 % corners of
+          robust-stabilize under both friction models (what the tilt observer is for).
 --ablation  prints docs/robust-law.md's table: what each term buys.
 """
 from __future__ import annotations
@@ -45,6 +48,18 @@ GRID = {   # the search of docs/robust-law.md
 }
 
 
+TILT_GRID = {   # --search-tilt (docs/robust-law.md, "Tilt observer")
+    ("law", "boundary"): (3.0, 3.6),
+    ("law", "tilt_observer_gain"): (1.0, 1.38, 1.7),
+    ("law", "tilt_gain"): (1.0, 1.26, 1.5),
+    ("law", "tilt_offset_limit"): (0.05, 0.1, 0.15),
+}
+
+# the corners' targets (host.campaign.TARGETS, robust-stabilize): worst run over the 64 corners
+CORNER_TARGETS = {"corners settle": ("settling_time_x", 2.5), "corners dip": ("pulse_min_theta_err", -0.17),
+                  "corners peak tau": ("peak_abs_tau", 5.0), "corners peak theta": ("peak_abs_theta", 1.0)}
+
+
 def margin(name: str, value) -> float:
     """1 - value/bound (positive: met with that relative margin; the dip's bound is negative, so
     the same ratio works for it); -inf when undefined (never settled, fell)."""
@@ -77,9 +92,9 @@ def scores(res: dict) -> dict:
     return {n: margin(n, res[sc].get(key)) for n, (key, sc, _, _) in TARGETS.items()}
 
 
-def _candidates():
-    keys = list(GRID)
-    for values in itertools.product(*GRID.values()):
+def _candidates(grid=GRID):
+    keys = list(grid)
+    for values in itertools.product(*grid.values()):
         ov: dict = {}
         for (sec, f), v in zip(keys, values):
             ov.setdefault(sec, {})[f] = v
@@ -107,16 +122,60 @@ def search(workers: int) -> None:
         print(f"  margin {worst:+.3f} mean {mean:+.3f}  {flat}")
 
 
+def _corner_run(item):
+    from host.campaign import run_on
+
+    overrides, variant = item
+    cfg = load_config(CONFIG_DIR / "robust.toml").replace(**overrides)
+    return run_on(load_scenario("robust-stabilize", config=cfg), variant)
+
+
+def search_tilt(workers: int) -> None:
+    """Rank as --search, the corners' worst runs counted as four more targets."""
+    from host.campaign import summarise, variants
+
+    vs = variants(True, 0, 0.2, 0, ("dissipative", "as-printed"))
+    cands = list(_candidates(TILT_GRID))
+    ranked = []
+    with ProcessPoolExecutor(workers) as pool:
+        for ov in cands:
+            res = evaluate(ov)
+            summ = summarise(list(pool.map(_corner_run, [(ov, v) for v in vs])), "stabilize")["targets"]
+            sc = scores(res)
+            for name, (key, bound) in CORNER_TARGETS.items():
+                t = summ[key]
+                sc[name] = 1.0 - t["worst"] / bound if t["met"] == len(vs) else float("-inf")
+            worst = min(sc.values())
+            mean = sum(sc.values()) / len(sc) if math.isfinite(worst) else float("-inf")
+            flat = " ".join(f"{f}={v:g}" for sec in ov.values() for f, v in sec.items())
+            vals = " ".join(f"{TARGETS[n][0]}={_cell(res[TARGETS[n][1]].get(TARGETS[n][0]), 4)}" for n in TARGETS)
+            corner = " ".join(f"{k}={summ[key]['met']}/{len(vs)},{_cell(summ[key]['worst'], 3)}"
+                              for k, (key, _) in CORNER_TARGETS.items())
+            print(f"{'MEETS' if worst >= 0 else '     '} margin {worst:+.3f} mean {mean:+.3f}  {flat}  |  {vals}  "
+                  f"|  {corner}", flush=True)
+            ranked.append((worst, mean, flat))
+    ranked.sort(key=lambda r: (r[0], r[1]), reverse=True)
+    print(f"{sum(1 for r in ranked if r[0] >= 0)} of {len(ranked)} candidates meet every target; best five:")
+    for worst, mean, flat in ranked[:5]:
+        print(f"  margin {worst:+.3f} mean {mean:+.3f}  {flat}")
+
+
+NO_TILT = {"tilt_observer_gain": 0.0, "tilt_gain": 0.0}
+
 ABLATION = [   # (label, config file, overrides on it)
     ("paper gains (paper.toml)", "paper", {}),
     ("paper + epsilon 2 (retune alone)", "paper", {"controller": {"epsilon": 2.0}}),
     ("paper + observer (L = 10)", "paper", {"law": {"observer_gain": 10.0}}),
     ("paper + observer + preview 0.3 s", "paper", {"law": {"observer_gain": 10.0, "preview": 0.3}}),
     ("... + epsilon 2", "paper", {"controller": {"epsilon": 2.0}, "law": {"observer_gain": 10.0, "preview": 0.3}}),
-    ("... + boundary 3 = robust-preview.toml", "robust-preview", {}),
+    ("... + boundary 3 (the design before the tilt observer)", "robust-preview", {"law": NO_TILT | {"boundary": 3.0}}),
+    ("... + tilt observer (boundary 3)", "robust-preview", {"law": {"boundary": 3.0}}),
+    ("... + boundary 3.6 = robust-preview.toml", "robust-preview", {}),
     ("robust.toml (no preview: what the C law carries)", "robust", {}),
-    ("robust-preview without the observer", "robust-preview", {"law": {"observer_gain": 0.0}}),
+    ("robust-preview without the tilt observer", "robust-preview", {"law": NO_TILT}),
+    ("robust-preview without the observers", "robust-preview", {"law": NO_TILT | {"observer_gain": 0.0}}),
     ("robust-preview without the boundary layer", "robust-preview", {"law": {"boundary": 1.0}}),
+    ("robust-preview, tilt observer without the theta_d shift (kappa 0)", "robust-preview", {"law": {"tilt_gain": 0.0}}),
     ("robust-preview with epsilon 1 (paper)", "robust-preview", {"controller": {"epsilon": 1.0}}),
     ("robust-preview + theta_d filter 5 rad/s", "robust-preview", {"law": {"theta_d_bandwidth": 5.0}}),
     ("robust-preview + theta_d filter 10 rad/s", "robust-preview", {"law": {"theta_d_bandwidth": 10.0}}),
@@ -153,15 +212,18 @@ def ablation(workers: int) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python3 -m host.tune", description=__doc__.splitlines()[0])
     ap.add_argument("--search", action="store_true", help="the grid search (a few minutes on 2 cores)")
+    ap.add_argument("--search-tilt", action="store_true", help="the tilt observer's grid, with the +-20 %% corners")
     ap.add_argument("--ablation", action="store_true", help="the ablation table (markdown)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
     args = ap.parse_args(argv)
     if args.workers < 1:
         ap.error("--workers: must be at least 1")
-    if not (args.search or args.ablation):
-        ap.error("give --search and/or --ablation")
+    if not (args.search or args.search_tilt or args.ablation):
+        ap.error("give --search, --search-tilt and/or --ablation")
     if args.search:
         search(args.workers)
+    if args.search_tilt:
+        search_tilt(args.workers)
     if args.ablation:
         print(ablation(args.workers))
     return 0
