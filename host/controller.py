@@ -146,7 +146,7 @@ class StatefulLaw:
             d_hat = self._clip(self.z + self.L * xd, self.dlim)
             d_hat2 = self._clip(self.z2 - self.L2 * thd, self.dlim)
             delta = self._clip(d_hat2 - d_hat, self.tlim)
-            th_d = th_d + self.kappa * delta
+            th_f, th_d = th_d, th_d + self.kappa * delta     # the filter's own state stays unshifted
         a1, a2, b1, b2, rho1, rho2 = self.a1, self.a2, self.b1, self.b2, self.rho1, self.rho2
         e1, e2 = x - x_d, xd - xd_d
         e3, e4 = th - th_d, thd - thd_d
@@ -173,7 +173,7 @@ class StatefulLaw:
         else:
             tau = self._clip(u, self.limit)
         if self.wf > 0:
-            self.thf = th_d + self.T * thd_d
+            self.thf = (th_d if self.L2 == 0 else th_f) + self.T * thd_d
             self.thfd = thd_d + self.T * thdd_d
         return tau
 

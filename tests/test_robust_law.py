@@ -192,6 +192,18 @@ def test_theta_d_filter_is_smooth_and_reaches_theta_s():
     assert seen[-1] == pytest.approx(ths, abs=1e-4)
 
 
+def test_theta_d_filter_with_the_tilt_observer_filters_theta_s_only():
+    """The tilt observer's shift kappa delta is added after the filter: the filter's state stays
+    a filter of theta_s(phi) (it once integrated the shift and the robot fell)."""
+    cfg = ROBUST.replace(law={"theta_d_bandwidth": 5.0})
+    sc = load_scenario("robust-stabilize", config=cfg)
+    law = make_law(cfg)
+    loop = ClosedLoop(sc)
+    tr = run_loop(loop, lambda o: law(*o.law_inputs()))
+    assert law.thf == pytest.approx(math.asin(1.2119 * math.sin(math.radians(10))), abs=1e-4)
+    assert metrics.compute(tr, sc)["settling_time_x"] <= 2.0
+
+
 # The shipped design meets the issue's targets (docs/robust-law.md), float reference.
 TV_PAPER = {"stabilize": 33.83, "terrain": 26.88}       # paper gains, dissipative (docs/robust-law.md)
 
