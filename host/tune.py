@@ -8,6 +8,7 @@
           shipped configuration: the nominal targets above plus the +-20 % corners of
           robust-stabilize under both friction models (what the tilt observer is for).
 --ablation  prints docs/robust-law.md's table: what each term buys.
+--poles   the closed loop linearised about its rest on 10 deg, with and without the tilt observer.
 """
 from __future__ import annotations
 
@@ -182,6 +183,61 @@ ABLATION = [   # (label, config file, overrides on it)
 ]
 
 
+def rest_poles(cfg, scale: dict | None = None, phi: float = math.radians(10.0)):
+    """(x at rest, continuous-time poles) of the closed loop linearised about its rest on a
+    uniform slope: friction-free plant (optionally scaled), RK4 at the control period, the law's
+    observer state in the loop; numerical Jacobian of the one-step map, log(eig) / T."""
+    import dataclasses
+
+    import numpy as np
+
+    from host.controller import make_law
+    from host.model import Coeffs, make_accel
+    from host.sim import rk4
+
+    plant = dataclasses.replace(cfg.plant, **(scale or {}))
+    accel = make_accel(Coeffs.of(plant), "none")
+    law, T = make_law(cfg), cfg.rate.control_dt
+    tilt = cfg.law.tilt_observer_gain > 0
+
+    def step(s):
+        law.z, law.z2 = s[4], (s[5] if tilt else None)
+        tau = law(s[0], s[1], s[2], s[3], 0.0, 0.0, 0.0, phi)
+        return np.array(list(rk4(accel, lambda _x: phi, *s[:4], tau, T)) + [law.z, law.z2 if tilt else 0.0])
+
+    from host.model import equilibrium
+
+    th = equilibrium(plant, phi)[0]
+    law(0.0, 0.0, th, 0.0, 0.0, 0.0, 0.0, phi)          # a fresh start, then iterate to the rest
+    s = np.array([0.0, 0.0, th, 0.0, law.z, law.z2 if tilt else 0.0])
+    for _ in range(200000):
+        nxt = step(s)
+        if np.max(np.abs(nxt - s)) < 1e-14:
+            break
+        s = nxt
+    n = 6 if tilt else 5
+    J = np.zeros((n, n))
+    for i in range(n):
+        d = np.zeros(6)
+        d[i] = 1e-7
+        J[:, i] = ((step(s + d) - step(s - d)) / 2e-7)[:n]
+    poles = np.log(np.linalg.eigvals(J).astype(complex)) / T
+    return float(s[0]), sorted(poles, key=lambda p: -p.real)
+
+
+def poles_table() -> str:
+    cfg = load_config(CONFIG_DIR / "robust.toml")
+    rows = ["| law | plant | x at rest | poles (rad/s) |", "| --- | --- | --- | --- |"]
+    for label, c in (("robust.toml", cfg), ("robust.toml without the tilt observer", cfg.replace(law=NO_TILT))):
+        for plab, sc in (("nominal", None), ("m_p +20 %, m_w -20 %", {"m_p": 1.2 * cfg.plant.m_p, "m_w": 0.8 * cfg.plant.m_w}),
+                         ("m_p -20 %, m_w +20 %", {"m_p": 0.8 * cfg.plant.m_p, "m_w": 1.2 * cfg.plant.m_w})):
+            x, p = rest_poles(c, sc)
+            txt = ", ".join(f"{z.real:.2f}" + (f" ± {abs(z.imag):.2f}j" if abs(z.imag) > 1e-6 else "")
+                            for z in p if z.imag >= -1e-6)
+            rows.append(f"| {label} | {plab} | {x * 1e3:+.2f} mm | {txt} |")
+    return "\n".join(rows)
+
+
 def _ablate(item):
     label, base, ov = item
     cfg = load_config(CONFIG_DIR / f"{base}.toml")
@@ -214,18 +270,21 @@ def main(argv=None) -> int:
     ap.add_argument("--search", action="store_true", help="the grid search (a few minutes on 2 cores)")
     ap.add_argument("--search-tilt", action="store_true", help="the tilt observer's grid, with the +-20 %% corners")
     ap.add_argument("--ablation", action="store_true", help="the ablation table (markdown)")
+    ap.add_argument("--poles", action="store_true", help="closed-loop poles linearised about the rest (markdown)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
     args = ap.parse_args(argv)
     if args.workers < 1:
         ap.error("--workers: must be at least 1")
-    if not (args.search or args.search_tilt or args.ablation):
-        ap.error("give --search, --search-tilt and/or --ablation")
+    if not (args.search or args.search_tilt or args.ablation or args.poles):
+        ap.error("give --search, --search-tilt, --ablation and/or --poles")
     if args.search:
         search(args.workers)
     if args.search_tilt:
         search_tilt(args.workers)
     if args.ablation:
         print(ablation(args.workers))
+    if args.poles:
+        print(poles_table())
     return 0
 
 

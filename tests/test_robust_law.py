@@ -240,3 +240,16 @@ def test_batch_of_unrelated_states_is_refused_for_a_law_with_state():
     with pytest.raises(UserError, match=r"the law has state .* not on a batch of states"):
         make_controller(ROBUST).torque(*args)
     make_controller(PAPER.replace(law={"boundary": 3.0})).torque(*args)     # no state: fine
+
+
+def test_linearised_rest_is_stable_and_on_target_with_the_tilt_observer():
+    """host.tune --poles (docs/robust-law.md): about the rest on 10 deg, every closed-loop pole in
+    the left half plane; the corner m_p -20 %, m_w +20 % rests 61 mm short without the tilt
+    observer and within 1 mm with it."""
+    from host.tune import NO_TILT, rest_poles
+
+    corner = {"m_p": 0.8 * ROBUST.plant.m_p, "m_w": 1.2 * ROBUST.plant.m_w}
+    x_with, p_with = rest_poles(ROBUST, corner)
+    x_without, p_without = rest_poles(ROBUST.replace(law=NO_TILT), corner)
+    assert max(p.real for p in p_with) < -1.0 and max(p.real for p in p_without) < -1.0
+    assert abs(x_with) < 1e-3 and abs(x_without) > 0.05
