@@ -131,7 +131,7 @@ class Counter:
 
     def run(self, raw8) -> tuple[int, int, int]:
         uc, A = self.uc, self.A
-        uc.mem_write(IN_ADDR, struct.pack("<8i", *[int(v) for v in raw8]))
+        uc.mem_write(IN_ADDR, struct.pack(f"<{len(raw8)}i", *[int(v) for v in raw8]))
         uc.reg_write(A.UC_ARM_REG_SP, RAM + 0x1E000)
         uc.reg_write(A.UC_ARM_REG_R0, IN_ADDR)
         uc.reg_write(A.UC_ARM_REG_R1, OUT_ADDR)
@@ -158,7 +158,8 @@ def count(law_dir: Path, cpu: str, raw: np.ndarray, work: Path, tau_check=None) 
 
 
 def states(cfg, kind: str, n: int, seed: int = 1) -> np.ndarray:
-    """(n, 8) physical states: uniform random in the envelope, or rows of a scenario trace."""
+    """(n, 9) physical states (host/signals.py order): uniform random in the envelope, or rows of a
+    scenario trace; phi_ahead = phi (what the simulator sends a law without preview)."""
     if kind == "random":
         e = cfg.envelope
         rng = np.random.default_rng(seed)
@@ -166,12 +167,12 @@ def states(cfg, kind: str, n: int, seed: int = 1) -> np.ndarray:
         xd = np.clip(x + rng.uniform(-e.x_err, e.x_err, n), -e.x, e.x)
         return np.stack([x, rng.uniform(-e.xdot, e.xdot, n), rng.uniform(-e.theta, e.theta, n),
                          rng.uniform(-e.thetadot, e.thetadot, n), xd, rng.uniform(-e.xdot, e.xdot, n),
-                         rng.uniform(-e.xddot_d, e.xddot_d, n), rng.uniform(-e.phi, e.phi, n)], axis=1)
+                         rng.uniform(-e.xddot_d, e.xddot_d, n), *[rng.uniform(-e.phi, e.phi, n)] * 2], axis=1)
     from host.scenario import load_scenario
     from host.sim import simulate
 
     tr = simulate(load_scenario(kind))
-    cols = ("x", "xdot", "theta_meas", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
+    cols = ("x", "xdot", "theta_meas", "thetadot", "x_d", "xdot_d", "xddot_d", "phi", "phi")
     arr = np.stack([tr[c] for c in cols], axis=1)
     idx = np.linspace(0, len(arr) - 1, min(n, len(arr))).astype(int)
     return arr[idx]

@@ -3,7 +3,7 @@
     from codegen.claw import load
     law = load(cfg)                        # generate (cached) + build (cached) + import
     tau_raw, flags = law.step(law.quantize(dict(x=0.0, xdot=0.0, theta=0.1, ...)))
-    tau, flags = law.step_batch(law.quantize(states))   # (N, 8) int32, the loop runs in C
+    tau, flags = law.step_batch(law.quantize(states))   # (N, 9) int32, the loop runs in C
 
 Raw vectors are in the order of ``uprise_law_in_t``, the signal contract's (host/signals.py),
 from which the cffi declarations and the batch glue below are derived. ``quantize`` is
@@ -108,7 +108,7 @@ void uprise_claw_batch_reset(const int32_t *raw, const uint8_t *reset, size_t n,
         z[i] = 0;
         valid[i] = 0u;
 #endif
-        uprise_claw_batch(raw + 8u * i, 1u, tau + i, flags + i);
+        uprise_claw_batch(raw + UPRISE_CLAW_N_IN * i, 1u, tau + i, flags + i);
     }
 }
 

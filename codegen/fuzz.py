@@ -131,14 +131,14 @@ def seed(target: str, corpus: Path) -> int:
         seeds = [b"\x00" + wire, b"\x01" + wire, b"\x10" + wire[: len(wire) // 2] + b"\x00\x00" + wire,
                  b"\x3f" + framing.encode_packet(steps[0][1]) + b"\x13\x37\x00" + framing.encode_packet(steps[1][1])]
     elif target == "app":
-        ids = [codec.ids[n] for n in ("STATE_X", "STATE_TH", "REF_X", "REF_A", "COMMIT", "STATE_FD")]
+        ids = [codec.ids[n] for n in ("STATE_X", "STATE_TH", "REF_X", "REF_A", "REF_P", "COMMIT", "STATE_FD")]
         ops = bytearray()
         for _, frames, fd in steps:
             for can_id, data in frames:
                 ops += bytes([ids.index(can_id)]) + data
             ops += b"\xc0"                    # one tick
         for _, _, fd in steps[:2]:
-            ops += bytes([5]) + fd[0][1] + b"\xd3"   # STATE_FD, 20 ticks
+            ops += bytes([ids.index(fd[0][0])]) + fd[0][1] + b"\xd3"   # STATE_FD, 20 ticks
         seeds = [bytes(ops), bytes(ops[: len(ops) // 2]) + b"\xff\xff" + bytes(ops)]
     elif target == "canframe":
         rec = bytearray()
@@ -151,7 +151,7 @@ def seed(target: str, corpus: Path) -> int:
     elif target == "law":
         for raw, _, _ in steps:
             seeds.append(b"".join(int(raw[k]).to_bytes(4, "little", signed=True) for k in LAW_INPUTS) + b"\x00")
-        seeds.append(b"\x00" * 32 + b"\xff")
+        seeds.append(b"\x00" * (4 * len(LAW_INPUTS)) + b"\xff")
     else:
         raise UserError(f"unknown fuzz target {target!r} (known: {', '.join(TARGETS)})")
     for i, s in enumerate(seeds):

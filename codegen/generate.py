@@ -128,10 +128,10 @@ def _context(cfg, d: Design) -> dict:
         timeout_ms=_g(cfg.limits.timeout_ms), theta_fall_raw=d.theta_fall_raw, theta_fall=_g(e.theta),
         q_theta=d.qin["theta"], probes=probes, ctype=ctype, pows=pows, tanh=tanh, recip=recip,
         approx_rows=approx_rows, signal_rows=signal_rows,
-        env_checks=[{"name": n, "raw": d.env_raw[n]} for n in numeric.WIRE],
+        env_checks=[{"name": n, "raw": d.env_raw[n]} for n in numeric.law_reads(cfg)],
         stmts=d.stmts, n_name=d.n_name, r_name=d.r_name, q_n=d.q_n, q_r=d.q_r, tau_shift=d.tau_shift,
         tau_negate=d.tau_negate, d_name=d.float_d, tau_scale=c_float(2.0 ** d.q_tau), rounding=d.rounding,
-        observer=d.observer,
+        observer=d.observer, preview=(_g(cfg.law.preview) if cfg.law.preview > 0 else None),
     )
 
 

@@ -551,6 +551,13 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     ph = inp("ph", -eb["phi"], eb["phi"], qin["phi"], "in->phi")
     xdd = inp("xdd", -eb["xddot_d"], eb["xddot_d"], qin["xddot_d"], "in->xddot_d")
     inputs = {"e1": e1, "e2": e2, "th": th, "e4": e4, "ph": ph, "xdd": xdd}
+    # law.preview: theta_d from the slope ahead (its own input, same bound and Q as phi); the
+    # nominal model keeps phi, the slope under the robot, as the float reference does
+    preview = cfg.law.preview > 0
+    if preview:
+        pha = inputs["pha"] = inp("pha", -eb["phi_ahead"], eb["phi_ahead"], qin["phi_ahead"], "in->phi_ahead")
+    else:
+        pha = ph
     # e1 in its own best format (exact left shift) for the fractional powers
     if fx:
         e1 = b.requant(e1, "e1n", doc="e1 in its best format")
@@ -571,7 +578,7 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
     cps = b.poly(cp, psi, "cps", "cos(psi)")
     sth = b.poly(st, th, "sth", "sin(theta)")
     sphi = b.poly(sph, ph, "sphi", "sin(phi)")
-    thd = b.poly(tdp, ph, "thd", "theta_d(phi)")
+    thd = b.poly(tdp, pha, "thd", "theta_d(phi_ahead)" if preview else "theta_d(phi)")
     e3 = b.sub(th, thd, "e3", doc="theta - theta_d")
 
     # ---- the two sliding surfaces -----------------------------------------------------
@@ -730,17 +737,20 @@ def build_law(cfg, arith: str = "fixed", rounding: str = "nearest", plan: Plan |
                   plan=plan, inputs=inputs, out_nodes=(N, R if fx else D), limit=limit, observer=obs)
 
 
+def law_reads(cfg) -> tuple[str, ...]:
+    """The inputs the generated law reads and checks against the envelope, in contract order:
+    phi_ahead only with law.preview > 0 (a law without preview ignores it)."""
+    return tuple(n for n in WIRE if n != "phi_ahead" or cfg.law.preview > 0)
+
+
 def check_generable(cfg, arith: str) -> None:
-    """The [law] options the generated law carries: boundary layer (both ariths), observer
-    (fixed). The theta_d filter and the preview are in the float reference only (the preview
-    needs the slope ahead, which no wire signal carries yet): refused, never silently dropped."""
+    """The [law] options the generated law carries: boundary layer and slope preview (both
+    ariths), observer (fixed). The theta_d filter is in the float reference only: refused,
+    never silently dropped."""
     w = cfg.law
     if w.theta_d_bandwidth > 0:
         raise ValueError("law.theta_d_bandwidth: the theta_d filter is in the float reference only, not in the "
                          "generated law; set it to 0 to generate C")
-    if w.preview > 0:
-        raise ValueError("law.preview: the slope preview needs phi ahead of the robot, which no wire signal "
-                         "carries; set it to 0 to generate C")
     if w.observer_gain > 0 and arith != "fixed":
         raise ValueError("law.observer_gain: the disturbance observer is generated in fixed point only (--arith fixed)")
 

@@ -118,6 +118,22 @@ class Schema:
                 return m
         return None
 
+    @property
+    def parts(self) -> tuple[Message, ...]:
+        """The request parts of a full-precision classic step, in send order: the harness's
+        classic messages without an E2E header of their own (COMMIT.parts_crc covers them)."""
+        return tuple(m for m in self.messages if m.sender == "HARNESS" and not m.fd and m.e2e_profile is None)
+
+    @property
+    def parts_signals(self) -> tuple[Signal, ...]:
+        """The parts' signals in send order: the bytes COMMIT.parts_crc covers (reserved bytes,
+        checked to be 0, are not in it)."""
+        return tuple(s for m in self.parts for s in m.signals)
+
+    @property
+    def parts_len(self) -> int:
+        return sum(s.size for s in self.parts_signals)
+
 
 def load_schema(path: str | Path | None = None) -> Schema:
     """Read and validate the schema; a bad entry raises UserError naming it."""
@@ -194,6 +210,11 @@ def load_schema(path: str | Path | None = None) -> Schema:
             receivers=tuple(n for n in nodes if n != sender),
             comment=str(m.get("comment", "")), signals=tuple(sigs), reserved=reserved,
             length=mlen, fd=fd, e2e_profile=prof, e2e_data_id=did))
+    parts_q = [s.q for m in messages if m.sender == "HARNESS" and not m.fd and m.e2e_profile is None
+               for s in m.signals]
+    if parts_q and parts_q != list(law_signals.NAMES):
+        raise UserError(f"{p.name}: the request parts (harness classic messages without e2e) must carry the law "
+                        f"inputs once each in contract order {law_signals.NAMES}, got {tuple(parts_q)}")
     e2e = {k: int(v) for k, v in doc.get("e2e", {}).items()}
     for k in ("max_delta_p11", "max_delta_p05", "parts_data_id"):
         if k not in e2e:
@@ -310,7 +331,18 @@ def render_c_header_text(schema: Schema, qformats: Mapping[str, int]) -> str:
         schema=schema, messages=msgs, enums=schema.enums, qformats=q, e2e=schema.e2e,
         crc8_nibble=[f"0x{v:02X}u" for v in crc_nibble_table(0x1D, 8)],
         crc16_nibble=[f"0x{v:04X}u" for v in crc_nibble_table(0x1021, 16)],
-        q_keys=[k for k in Q_KEYS if k in q], hash=schema_hash(schema, q))
+        q_keys=[k for k in Q_KEYS if k in q], hash=schema_hash(schema, q),
+        parts=[m.name for m in schema.parts], parts_len=schema.parts_len,
+        parts_signals=[{"name": s.name, "ctype": s.ctype, "offset": off} for s, off in
+                       zip(schema.parts_signals, _offsets(schema.parts_signals))])
+
+
+def _offsets(sigs) -> list[int]:
+    out, off = [], 0
+    for s in sigs:
+        out.append(off)
+        off += s.size
+    return out
 
 
 def render_c_header(schema: Schema, qformats: Mapping[str, int], out_dir: str | Path) -> Path:

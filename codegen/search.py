@@ -78,9 +78,13 @@ def seeds(law, cfg, n_phi: int = 64, n_random: int = 2000, seed: int = 1, center
         rows.append([sx * e["x_err"], sxd * e["xdot"], sth * e["theta"], std * e["thetadot"], 0,
                      -sxd * e["xdot"], sxdd * e["xddot_d"], sph * e["phi"]])
     rows += _s_sweep(law, cfg, rng, n_phi, centers)
+    # phi_ahead (the 9th input) = phi on the structured rows: theta stays at theta_d of the slope
+    # theta_d is taken from, with or without a preview; the random rows draw it on its own
+    st = np.array(rows, dtype=np.int64)
+    st = np.column_stack([st, st[:, ORDER.index("phi")]])
     lim = np.array([e[n] for n in ORDER], dtype=np.int64)
-    rnd = (rng.uniform(-1, 1, (n_random, 8)) * lim).astype(np.int64)
-    return _clip_env(law, np.concatenate([np.array(rows, dtype=np.int64), rnd]))
+    rnd = (rng.uniform(-1, 1, (n_random, len(ORDER))) * lim).astype(np.int64)
+    return _clip_env(law, np.concatenate([st, rnd]))
 
 
 def _s_sweep(law, cfg, rng, n_phi: int, centers) -> list[list[int]]:
@@ -140,7 +144,7 @@ def worst_case(law, cfg, n_phi: int = 64, n_random: int = 2000, refine: int = 8,
         scale = 1e-3
         for _ in range(iters):
             cand = np.repeat(cur[None, :], batch, axis=0)
-            k = rng.integers(0, 8, batch)
+            k = rng.integers(0, len(ORDER), batch)
             step = rng.normal(0, 1, batch) * scale * lim[k]
             step = np.where(np.abs(step) < 1, np.sign(rng.normal(size=batch)) * rng.integers(1, 4, batch), step)
             cand[np.arange(batch), k] += step.astype(np.int64)

@@ -20,9 +20,10 @@ from host.signals import quantize_one
 
 #: The law's inputs in uprise_law_in_t order (the signal contract, host/signals.py).
 LAW_INPUTS = signals.NAMES
-#: The four request parts, then COMMIT: the order the harness sends one step.
-REQUEST_MESSAGES = ("STATE_X", "STATE_TH", "REF_X", "REF_A", "COMMIT")
-#: The CAN FD request: one frame carrying the whole step (the four parts + COMMIT).
+#: The five request parts (the schema's, codegen.proto.Schema.parts), then COMMIT: the order
+#: the harness sends one step.
+REQUEST_MESSAGES = (*(m.name for m in load_schema().parts), "COMMIT")
+#: The CAN FD request: one frame carrying the whole step (the five parts + COMMIT).
 REQUEST_MESSAGE_FD = "STATE_FD"
 #: The law's one quantiser (half away from zero, saturated to +-INT32_MAX).
 quantise = quantize_one
@@ -198,11 +199,12 @@ class Codec:
         return c
 
     def parts_crc(self, raw_inputs: Mapping[str, int]) -> int:
-        """COMMIT.parts_crc: CRC-16/CCITT-FALSE over the four parts' 32 bytes + the parts data ID."""
+        """COMMIT.parts_crc: CRC-16/CCITT-FALSE over the parts' signal bytes (the law inputs,
+        int32 LE in contract order: 36 bytes) + the parts data ID."""
         from e2e.crc import calculate_crc16
 
         r = raw_inputs
-        body = struct.pack("<8i", *(r[k] for k in LAW_INPUTS))
+        body = b"".join(struct.pack("<" + s.struct_code, r[s.q]) for s in self.schema.parts_signals)
         return calculate_crc16(body + self.schema.e2e["parts_data_id"].to_bytes(2, "little"))
 
     def unpack(self, name_or_id: str | int, data: bytes) -> dict[str, int]:
@@ -220,7 +222,7 @@ class Codec:
     # -- one step -----------------------------------------------------------------
     def request_frames(self, raw_inputs: Mapping[str, int], seq: int, cmd: int = 0,
                        fd: bool = False) -> list[tuple[int, bytes]]:
-        """The frames of a step: classic = four parts in table order, then COMMIT(seq, cmd);
+        """The frames of a step: classic = five parts in table order, then COMMIT(seq, cmd);
         ``fd=True`` = the one 48-byte STATE_FD frame carrying all of it."""
         ids = self.ids
         r = raw_inputs
@@ -228,14 +230,9 @@ class Codec:
             vals = {k: r[k] for k in LAW_INPUTS}
             return [(ids[REQUEST_MESSAGE_FD], self.pack(REQUEST_MESSAGE_FD, vals, seq=seq & 0xFFFF, cmd=cmd,
                                                         counter=self.next_counter(REQUEST_MESSAGE_FD)))]
-        return [
-            (ids["STATE_X"], self.pack("STATE_X", x=r["x"], xdot=r["xdot"])),
-            (ids["STATE_TH"], self.pack("STATE_TH", theta=r["theta"], thetadot=r["thetadot"])),
-            (ids["REF_X"], self.pack("REF_X", x_d=r["x_d"], xdot_d=r["xdot_d"])),
-            (ids["REF_A"], self.pack("REF_A", xddot_d=r["xddot_d"], phi=r["phi"])),
-            (ids["COMMIT"], self.pack("COMMIT", seq=seq & 0xFFFF, cmd=cmd, parts_crc=self.parts_crc(r),
-                                      counter=self.next_counter("COMMIT"))),
-        ]
+        parts = [(m.id, self.pack(m.id, {s.name: r[s.q] for s in m.signals})) for m in self.schema.parts]
+        return parts + [(ids["COMMIT"], self.pack("COMMIT", seq=seq & 0xFFFF, cmd=cmd, parts_crc=self.parts_crc(r),
+                                                  counter=self.next_counter("COMMIT")))]
 
     def reply_counter(self, frames: list[tuple[int, bytes]]) -> int:
         """The E2E counter TORQUE must echo for a request (its last frame's, modulo 15)."""

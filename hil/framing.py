@@ -2,7 +2,7 @@
 
 A packet is ``COBS(payload || crc16_le) || 0x00``; the payload is records
 ``id (u16 LE) | len (u8) | data[len]``, at most MAX_PAYLOAD bytes (the schema's
-[serial] max_payload, 64). COBS makes 0x00 a reliable
+[serial] max_payload, 66). COBS makes 0x00 a reliable
 packet boundary, so a receiver that lost bytes (or started mid-stream) resynchronises at
 the next 0x00; the CRC catches the rest. Same format in the firmware's C.
 """

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from host import signals
 from host.sim import TRACE_COLUMNS
 
 
@@ -22,8 +23,8 @@ class Trace:
     noise: np.ndarray           # (n,) theta measurement noise
     dist: np.ndarray            # (n, substeps) disturbance torque per RK4 substep
     state: np.ndarray = None    # (n, 4) true state at the step's start
-    phys: np.ndarray = None     # (n, 8) physical law inputs (theta with noise)
-    raw: np.ndarray = None      # (n, 8) int32 on the wire
+    phys: np.ndarray = None     # (n, 9) physical law inputs (theta with noise), host/signals.py order
+    raw: np.ndarray = None      # (n, 9) int32 on the wire
     tau_raw: np.ndarray = None  # (n,) int32 of TORQUE(seq)
     flags: np.ndarray = None
     fault: np.ndarray = None
@@ -57,8 +58,8 @@ class Trace:
                 dist[k, j] = scenario.disturbance(t0 if j == 0 else t0 + j * h)
         tr = cls(n=n, substeps=sub, inputs_ref=ref, noise=np.ascontiguousarray(noise, dtype=float), dist=dist)
         tr.state = np.zeros((n, 4))
-        tr.phys = np.zeros((n, 8))
-        tr.raw = np.zeros((n, 8), dtype=np.int32)
+        tr.phys = np.zeros((n, len(signals.NAMES)))
+        tr.raw = np.zeros((n, len(signals.NAMES)), dtype=np.int32)
         tr.tau_raw = np.zeros(n, dtype=np.int32)
         tr.flags = np.zeros(n, dtype=np.uint8)
         tr.fault = np.zeros(n, dtype=np.uint8)

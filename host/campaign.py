@@ -81,7 +81,7 @@ def _scenario(scenario: str, config: str | None):
 def run_variant(scenario: str, config: str | None, variant: Variant, law: str = "float") -> dict:
     """One closed loop of the scenario on the varied plant; its metrics (or how it ended)."""
     from host import metrics
-    from host.controller import StatefulLaw, make_controller
+    from host.controller import make_controller
     from host.sim import ClosedLoop, PlantLeftDomain, run_loop
 
     sc = _scenario(scenario, config)
@@ -89,10 +89,7 @@ def run_variant(scenario: str, config: str | None, variant: Variant, law: str = 
     loop = ClosedLoop(sc, plant=plant, friction=variant.friction)
     if law == "float":
         fn = make_controller(sc.config).scalar
-        if isinstance(fn, StatefulLaw):
-            torque = lambda o: fn(*o.law_inputs(), o.phi_ahead)  # noqa: E731
-        else:
-            torque = lambda o: fn(*o.law_inputs())  # noqa: E731
+        torque = lambda o: fn(*o.law_inputs())  # noqa: E731
     else:
         from codegen import claw
 

@@ -23,7 +23,8 @@ VARIANTS = ("tss", "ss")
 
 
 def make_law(cfg: Config, variant: str = "tss", lib=SCALAR):
-    """law(x, xd, th, thd, x_d, xd_d, xdd_d, phi) -> tau, written once for scalars and arrays.
+    """law(x, xd, th, thd, x_d, xd_d, xdd_d, phi[, phi_ahead]) -> tau, written once for scalars
+    and arrays (phi_ahead, the 9th input of the signal contract, only matters with law.preview).
 
     With a [law] section (cfg.law.enabled) the law has state: a :class:`StatefulLaw`."""
     if variant not in VARIANTS:
@@ -46,7 +47,7 @@ def make_law(cfg: Config, variant: str = "tss", lib=SCALAR):
     floor2 = floor if rho2 < 1.0 else 0.0
     clip = (lambda v: min(max(v, -limit), limit)) if lib is SCALAR else (lambda v: np.clip(v, -limit, limit))
 
-    def law(x, xd, th, thd, x_d, xd_d, xdd_d, phi):
+    def law(x, xd, th, thd, x_d, xd_d, xdd_d, phi, phi_ahead=None):   # no preview: phi_ahead unused
         f1, g1, f2, g2 = fg(th, thd, phi)
         th_d = ths(phi)           # theta_d(dot) = theta_d(ddot) = 0: phi is piecewise constant
         e1, e2 = x - x_d, xd - xd_d
@@ -174,8 +175,9 @@ class Controller:
             self.scalar.reset()
             self._array.reset()
 
-    def torque(self, x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi):
-        args = (x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi)
+    def torque(self, x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi, phi_ahead=None):
+        """The signal contract's inputs (host/signals.py); phi_ahead None means phi (no preview)."""
+        args = (x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi, phi if phi_ahead is None else phi_ahead)
         if all(isinstance(v, (int, float)) for v in args):
             return self.scalar(*(float(v) for v in args))
         if self.stateful and self._array.has_state:

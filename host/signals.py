@@ -48,6 +48,8 @@ INPUTS: tuple[Signal, ...] = (
     Signal("xdot_d", "m/s", "envelope.xdot", "velocity set-point"),
     Signal("xddot_d", "m/s^2", "envelope.xddot_d", "acceleration set-point"),
     Signal("phi", "rad", "envelope.phi", "slope angle under the robot, positive uphill"),
+    Signal("phi_ahead", "rad", "envelope.phi", "slope angle at x + law.preview * xdot_d, the slope the robot is "
+           "about to reach; equals phi when the law has no preview"),
 )
 OUTPUT = Signal("tau", "N*m", "limits.torque", "wheel torque command, saturated to the limit")
 
@@ -72,7 +74,7 @@ BY_NAME: dict[str, Signal] = {s.name: s for s in ALL}
 def quantize(values, q) -> np.ndarray:
     """Physical values -> raw int32: round(v 2^q) half away from zero, saturated to +-INT32_MAX.
 
-    ``values`` and ``q`` broadcast (an (..., 8) array against the 8 input formats, or a
+    ``values`` and ``q`` broadcast (an (..., 9) array against the 9 input formats, or a
     scalar against one). NaN has no raw value: it is a UserError, never a silent number.
     """
     v = np.asarray(values, dtype=float)

@@ -17,7 +17,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from host.controller import StatefulLaw, make_controller, make_law
+from host.controller import make_controller, make_law
 from host.model import ARRAY, Coeffs, make_accel, make_theta_s
 
 TRACE_COLUMNS = ("t", "x", "xdot", "theta", "thetadot", "theta_meas", "x_d", "xdot_d", "xddot_d",
@@ -70,11 +70,12 @@ class Observation(NamedTuple):
     xddot_d: float
     theta_d: float
     phi: float
-    phi_ahead: float | None = None   # slope at x + law.preview * xdot_d (only with law.preview > 0)
+    phi_ahead: float   # slope at x + law.preview * xdot_d (law.preview > 0), else phi
 
     def law_inputs(self) -> tuple[float, ...]:
-        """Arguments of Controller.torque / the C law, in API order."""
-        return (self.x, self.xdot, self.theta, self.thetadot, self.x_d, self.xdot_d, self.xddot_d, self.phi)
+        """Arguments of Controller.torque / the C law, in the signal contract's order (host/signals.py)."""
+        return (self.x, self.xdot, self.theta, self.thetadot, self.x_d, self.xdot_d, self.xddot_d, self.phi,
+                self.phi_ahead)
 
 
 class ClosedLoop:
@@ -111,7 +112,7 @@ class ClosedLoop:
         x, xd, th, thd = self.state
         phi = sc.terrain.phi(x)
         x_d, xd_d, xdd_d = sc.reference(t)
-        ahead = sc.terrain.phi(x + self.preview * xd_d) if self.preview > 0 else None
+        ahead = sc.terrain.phi(x + self.preview * xd_d) if self.preview > 0 else phi
         self._obs = Observation(t, x, xd, th + self.noise[self.step], thd, th, x_d, xd_d, xdd_d,
                                 self.theta_s(phi), phi, ahead)
         return self._obs
@@ -182,8 +183,6 @@ def run_loop(loop: ClosedLoop, torque: Callable[[Observation], float], progress:
 def simulate(scenario, controller: str = "tss", progress: bool | None = False) -> dict[str, np.ndarray]:
     """The scenario with the float64 reference controller in the loop."""
     law = make_controller(scenario.config, controller).scalar
-    if isinstance(law, StatefulLaw):
-        return run_loop(ClosedLoop(scenario), lambda o: law(*o.law_inputs(), o.phi_ahead), progress)
     return run_loop(ClosedLoop(scenario), lambda o: law(*o.law_inputs()), progress)
 
 
@@ -240,11 +239,8 @@ def simulate_batch(scenario, n: int, controller: str = "tss", spread: float = 0.
         t = i * dt_c
         phi = phi_of(x)
         x_d, xd_d, xdd_d = scenario.reference(t)
-        if isinstance(law, StatefulLaw):
-            ahead = phi_of(x + law.preview * xd_d) if law.preview > 0 else None
-            tau = law(x, xd, th + noise[i], thd, x_d, xd_d, xdd_d, phi, ahead)
-        else:
-            tau = law(x, xd, th + noise[i], thd, x_d, xd_d, xdd_d, phi)
+        ahead = phi_of(x + cfg.law.preview * xd_d) if cfg.law.preview > 0 else phi
+        tau = law(x, xd, th + noise[i], thd, x_d, xd_d, xdd_d, phi, ahead)
         out_x[i], out_th[i], out_tau[i] = x, th, tau
         for j in range(sub):
             u = tau + scenario.disturbance(t + j * h)

@@ -17,7 +17,7 @@ from hil.codec import Codec, E2EReceiver, e2e_check, e2e_protect
 from host.errors import UserError
 
 QF = {"x": 20, "xdot": 22, "theta": 28, "thetadot": 24, "x_d": 20, "xdot_d": 22, "xddot_d": 22,
-      "phi": 28, "tau": 24}
+      "phi": 28, "phi_ahead": 28, "tau": 24}
 
 C_MAIN = r"""
 #include <stdio.h>
@@ -143,7 +143,7 @@ def test_receiver_window(schema):
 def test_request_frames_carry_e2e(schema):
     codec = Codec(QF, schema)
     raw = {k: i * 1000 - 3000 for i, k in enumerate(("x", "xdot", "theta", "thetadot", "x_d", "xdot_d",
-                                                      "xddot_d", "phi"))}
+                                                      "xddot_d", "phi", "phi_ahead"))}
     ctrs = []
     for seq in range(1, 20):
         frames = codec.request_frames(raw, seq, fd=False)

@@ -12,7 +12,7 @@ import struct
 
 import pytest
 
-ID_STATE_X, ID_STATE_TH, ID_REF_X, ID_REF_A, ID_COMMIT = 0x120, 0x121, 0x122, 0x123, 0x124
+ID_STATE_X, ID_STATE_TH, ID_REF_X, ID_REF_A, ID_COMMIT, ID_REF_P = 0x120, 0x121, 0x122, 0x123, 0x124, 0x125
 ID_TORQUE, ID_STATUS = 0x130, 0x131
 FAULT = dict(NONE=0, BAD_FRAME=1, INCOMPLETE=2, TIMEOUT=3, FALL=4, ENVELOPE=5, OVERFLOW=6,
              WATCHDOG=7, HARDFAULT=8, SEQUENCE=9, E2E_CRC=10, E2E_DATA_ID=11, E2E_COUNTER=12)
@@ -102,10 +102,17 @@ def p11_ok(data: bytes, data_id: int) -> bool:
         bytearray(data), data_id, data_id_mode=e2e_p11.E2E_P11_DATAID_NIBBLE)
 
 
+def full_state(state) -> tuple:
+    """The nine raw law inputs; an 8-tuple (no phi_ahead) gets phi_ahead = phi, as the simulator
+    sends for a law without preview."""
+    state = tuple(state)
+    return state + (state[7],) if len(state) == 8 else state
+
+
 def parts_crc(state) -> int:
     from e2e.crc import calculate_crc16
 
-    return calculate_crc16(struct.pack("<8i", *state) + struct.pack("<H", PARTS_DATA_ID))
+    return calculate_crc16(struct.pack("<9i", *full_state(state)) + struct.pack("<H", PARTS_DATA_ID))
 
 
 def next_ctr() -> int:
@@ -113,7 +120,7 @@ def next_ctr() -> int:
     return _next_ctr[0]
 
 
-def commit(seq, cmd=0, state=(0,) * 8, ctr=None, data_id=E2E_ID["COMMIT"]):
+def commit(seq, cmd=0, state=(0,) * 9, ctr=None, data_id=E2E_ID["COMMIT"]):
     """An E2E-protected COMMIT; ``ctr`` None takes the next counter."""
     ctr = next_ctr() if ctr is None else ctr
     CTR_SEQ[ctr] = seq & 0xFFFF
@@ -121,10 +128,12 @@ def commit(seq, cmd=0, state=(0,) * 8, ctr=None, data_id=E2E_ID["COMMIT"]):
     return p11(d, data_id, ctr)
 
 
-def step_records(seq, state, cmd=0, parts=(0, 1, 2, 3), ctr=None):
-    """state = (x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi) raw int32s."""
-    ids = (ID_STATE_X, ID_STATE_TH, ID_REF_X, ID_REF_A)
-    recs = [(ids[k], struct.pack("<ii", state[2 * k], state[2 * k + 1])) for k in parts]
+def step_records(seq, state, cmd=0, parts=(0, 1, 2, 3, 4), ctr=None):
+    """state = (x, xdot, theta, thetadot, x_d, xdot_d, xddot_d, phi[, phi_ahead]) raw int32s;
+    part 4 is REF_P (phi_ahead, reserved bytes 0)."""
+    state = full_state(state)
+    ids = (ID_STATE_X, ID_STATE_TH, ID_REF_X, ID_REF_A, ID_REF_P)
+    recs = [(ids[k], struct.pack("<ii", state[2 * k], state[2 * k + 1] if k < 4 else 0)) for k in parts]
     recs.append((ID_COMMIT, commit(seq, cmd, state, ctr)))
     return recs
 
@@ -315,7 +324,7 @@ def make_script(n, theta_fall, seed=7):
         if r > 0.97:
             script.append((packet(step_records(k, st, cmd), corrupt_crc=True), False))
         elif 0.94 < r <= 0.97:
-            parts = tuple(sorted(rng.sample(range(4), rng.randint(0, 3))))
+            parts = tuple(sorted(rng.sample(range(5), rng.randint(0, 4))))
             script.append((packet(step_records(k, st, cmd, parts=parts)), True))
         else:
             script.append((packet(step_records(k, st, cmd)), True))

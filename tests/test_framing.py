@@ -10,7 +10,7 @@ from host.errors import UserError
 SETTINGS = settings(max_examples=200, deadline=None, derandomize=True)
 
 frame = st.tuples(st.integers(0, 0x7FF), st.binary(min_size=0, max_size=8))
-frames_list = st.lists(frame, min_size=0, max_size=5)  # 5 * 11 = 55 <= 64
+frames_list = st.lists(frame, min_size=0, max_size=6)  # 6 * 11 = 66 <= 66
 
 
 def test_crc_check_value():
@@ -125,14 +125,17 @@ def test_malformed_records_are_errors():
     body = fr.cobs_encode(payload + fr.crc16_ccitt_false(payload).to_bytes(2, "little"))
     with pytest.raises(fr.FramingError, match="header truncated"):
         fr.decode_packet(body)
-    with pytest.raises(UserError, match="exceeds the maximum of 64"):
-        fr.encode_packet([(0x120, bytes(8))] * 6)
+    with pytest.raises(UserError, match="exceeds the maximum of 66"):
+        fr.encode_packet([(0x120, bytes(8))] * 6 + [(0x120, b"")])
     with pytest.raises(fr.FramingError, match="runs past the end"):
         fr.cobs_decode(b"\x05\x01\x02")
 
 
 def test_one_step_request_fits_one_packet():
-    """Five 8-byte frames = 55 bytes of payload: one packet per step, as the contract says."""
-    frames = [(0x120 + i, bytes([i + 1] * 8)) for i in range(5)]
-    assert len(fr.encode_records(frames)) == 55
+    """Six 8-byte frames (five parts + COMMIT) = 66 bytes of payload: one packet per step, as the
+    contract says ([serial] max_payload = 66)."""
+    from hil.codec import REQUEST_MESSAGES
+
+    frames = [(0x120 + i, bytes([i + 1] * 8)) for i in range(len(REQUEST_MESSAGES))]
+    assert len(fr.encode_records(frames)) == 66 == fr.MAX_PAYLOAD
     assert fr.decode_packet(fr.encode_packet(frames)[:-1]) == frames

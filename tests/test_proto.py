@@ -5,6 +5,8 @@ import random
 import shutil
 import subprocess
 
+import struct
+
 import pytest
 
 from codegen import proto
@@ -12,7 +14,7 @@ from hil.codec import Codec, quantise
 from host.errors import UserError
 
 QF = {"x": 20, "xdot": 22, "theta": 28, "thetadot": 24, "x_d": 20, "xdot_d": 22,
-      "xddot_d": 20, "phi": 28, "tau": 24}
+      "xddot_d": 20, "phi": 28, "phi_ahead": 28, "tau": 24}
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +44,7 @@ def vectors(schema, n=12, seed=7):
 
 def test_schema_matches_interfaces_table(schema):
     ids = {m.name: m.id for m in schema.messages}
-    assert ids == {"STATE_X": 0x120, "STATE_TH": 0x121, "REF_X": 0x122, "REF_A": 0x123,
+    assert ids == {"STATE_X": 0x120, "STATE_TH": 0x121, "REF_X": 0x122, "REF_A": 0x123, "REF_P": 0x125,
                    "COMMIT": 0x124, "STATE_FD": 0x128, "TORQUE": 0x130, "STATUS": 0x131,
                    "STATUS_E2E": 0x132}
     assert {m.name for m in schema.messages if m.fd or m.length != 8} == {"STATE_FD"}
@@ -233,10 +235,16 @@ def test_codec_rejects_malformed_frames(schema):
 def test_request_frames_round_trip(schema):
     codec = Codec(QF, schema)
     phys = {"x": 0.1, "xdot": -0.2, "theta": 0.03, "thetadot": -0.4, "x_d": 1.0, "xdot_d": 0.5,
-            "xddot_d": 0.0, "phi": 0.1745}
+            "xddot_d": 0.0, "phi": 0.1745, "phi_ahead": -0.0873}
     raw = codec.quantise_inputs(phys)
     frames = codec.request_frames(raw, seq=65537, cmd=1)
-    assert [f[0] for f in frames] == [0x120, 0x121, 0x122, 0x123, 0x124]
+    assert [f[0] for f in frames] == [0x120, 0x121, 0x122, 0x123, 0x125, 0x124]
+    assert frames[4][1] == struct.pack("<i", raw["phi_ahead"]) + bytes(4)   # REF_P, reserved 0
+    # COMMIT.parts_crc: CRC-16/CCITT-FALSE over the nine inputs (36 bytes, contract order) + data ID
+    from e2e.crc import calculate_crc16
+    body = struct.pack("<9i", *(raw[k] for k in ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d",
+                                                 "phi", "phi_ahead")))
+    assert codec.unpack("COMMIT", frames[5][1])["parts_crc"] == calculate_crc16(body + b"\x20\x05")
     back, seq, cmd = codec.parse_request(frames)
     assert back == raw and seq == 1 and cmd == 1
     deq = codec.dequantise_inputs(raw)
@@ -250,21 +258,22 @@ def test_state_fd_is_one_48_byte_fd_frame(schema, tmp_path):
 
     codec = Codec(QF, schema)
     m = schema.by_name("STATE_FD")
-    assert (m.id, m.length, m.fd, m.reserved) == (0x128, 48, True, ((38, 48),))
+    assert (m.id, m.length, m.fd, m.reserved) == (0x128, 48, True, ((42, 48),))
     phys = {"x": 0.1, "xdot": -0.2, "theta": 0.03, "thetadot": -0.4, "x_d": 1.0, "xdot_d": 0.5,
-            "xddot_d": -0.25, "phi": 0.1745}
+            "xddot_d": -0.25, "phi": 0.1745, "phi_ahead": 0.0873}
     raw = codec.quantise_inputs(phys)
     frames = codec.request_frames(raw, seq=65538, cmd=1, fd=True)
     assert len(frames) == 1 and frames[0][0] == 0x128 and len(frames[0][1]) == 48
     data = frames[0][1]
     order = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
-    assert struct.unpack_from("<8iHB", data, 3) == (*(raw[k] for k in order), 2, 1)
-    assert data[38:] == bytes(10)
+    assert struct.unpack_from("<8iHBi", data, 3) == (*(raw[k] for k in order), 2, 1, raw["phi_ahead"])
+    assert data[42:] == bytes(6)
     assert data[2] == 0      # E2E P05 counter of the first STATE_FD
     # the same bytes as the classic parts carry, in uprise_law_in_t order
     classic = codec.request_frames(raw, seq=2, cmd=1)
     assert data[3:35] == b"".join(d for _, d in classic[:4])
-    assert data[35:38] == classic[4][1][2:5]
+    assert data[35:38] == classic[5][1][2:5]
+    assert data[38:42] == classic[4][1][:4]
     back, seq, cmd = codec.parse_request(frames)
     assert back == raw and (seq, cmd) == (2, 1)
     with pytest.raises(UserError, match="40 bytes, expected 48"):
@@ -272,7 +281,8 @@ def test_state_fd_is_one_48_byte_fd_frame(schema, tmp_path):
     text = proto.render_c_header(schema, QF, tmp_path).read_text()
     for name in ["UPRISE_ID_STATE_FD 0x128u", "UPRISE_LEN_STATE_FD 48u", "UPRISE_LEN_TORQUE 8u",
                  "uprise_pack_state_fd(uint8_t d[48], int32_t x, int32_t xdot, int32_t theta, int32_t thetadot, "
-                 "int32_t x_d, int32_t xdot_d, int32_t xddot_d, int32_t phi, uint16_t seq, uint8_t cmd)".replace(
+                 "int32_t x_d, int32_t xdot_d, int32_t xddot_d, int32_t phi, uint16_t seq, uint8_t cmd, "
+                 "int32_t phi_ahead)".replace(
                      "d[48], ", "d[48], uint16_t e2e_crc, uint8_t e2e_ctr, "),
                  "uprise_reserved_zero_state_fd(const uint8_t d[48])", "case UPRISE_ID_STATE_FD:"]:
         assert name in text, name
@@ -288,7 +298,7 @@ def test_state_fd_in_the_dbc(schema, tmp_path):
     assert dm.name == "STATE_FD" and dm.is_fd and dm.length == 48
     assert not any(x.is_fd for x in db.messages if x.frame_id != 0x128)
     raw = {"x": -5, "xdot": 7, "theta": 1 << 27, "thetadot": -(1 << 20), "x_d": 3, "xdot_d": -3,
-           "xddot_d": 9, "phi": -(1 << 26)}
+           "xddot_d": 9, "phi": -(1 << 26), "phi_ahead": 1 << 25}
     (_, data), = codec.request_frames(raw, seq=513, cmd=0, fd=True)
     got = dm.decode(data, decode_choices=False)
     hdr = {"e2e_crc": int.from_bytes(data[:2], "little"), "e2e_ctr": data[2]}

@@ -6,12 +6,13 @@
 #define PART_STATE_TH (1u << 1)
 #define PART_REF_X    (1u << 2)
 #define PART_REF_A    (1u << 3)
-#define PARTS_ALL     (PART_STATE_X | PART_STATE_TH | PART_REF_X | PART_REF_A)
+#define PART_REF_P    (1u << 4)
+#define PARTS_ALL     (PART_STATE_X | PART_STATE_TH | PART_REF_X | PART_REF_A | PART_REF_P)
 #define STATUS_PERIOD_TICKS 100u
 /* Freshness (docs/firmware.md, "Freshness"). Pending parts as old as the timeout are
  * dropped, whether or not a step has run yet (after the first step TIMEOUT drops them at
  * the same tick). Not one period: ticks can come in bursts (a busy main loop catches up,
- * the host port's clock jumps in a UML guest), and the five frames of a classic step
+ * the host port's clock jumps in a UML guest), and the six frames of a classic step
  * already take most of a period on a 1 Mbit/s bus. A step that travels in one frame or
  * packet (CAN FD, serial) is never older than that frame. */
 #define PARTS_MAX_AGE_TICKS UPRISE_TIMEOUT_TICKS
@@ -52,6 +53,7 @@ typedef struct {
 } app_state_t;
 
 static app_state_t g;
+static const uprise_law_in_t no_input; /* all inputs 0 (static storage), whatever their number */
 
 uint8_t app_fault(void)
 {
@@ -117,8 +119,7 @@ static void latch(uint8_t fault)
 
 void app_init(uint8_t boot_fault)
 {
-    uprise_law_in_t zero = {0, 0, 0, 0, 0, 0, 0, 0};
-    g.in = zero;
+    g.in = no_input;
     g.parts = 0u;
     g.latched = UPRISE_FAULT_NONE;
     g.transient = UPRISE_FAULT_NONE;
@@ -237,10 +238,8 @@ static void reject_seq(void)
 static int parts_crc_ok(uint16_t parts_crc)
 {
     uint8_t b[UPRISE_E2E_PARTS_LEN];
-    uprise_pack_state_x(&b[0], g.in.x, g.in.xdot);
-    uprise_pack_state_th(&b[8], g.in.theta, g.in.thetadot);
-    uprise_pack_ref_x(&b[16], g.in.x_d, g.in.xdot_d);
-    uprise_pack_ref_a(&b[24], g.in.xddot_d, g.in.phi);
+    uprise_pack_parts(b, g.in.x, g.in.xdot, g.in.theta, g.in.thetadot, g.in.x_d, g.in.xdot_d, g.in.xddot_d,
+                      g.in.phi, g.in.phi_ahead);
     return uprise_parts_crc(b) == parts_crc;
 }
 
@@ -290,7 +289,7 @@ static void run_step(uint16_t seq, uint8_t cmd, uint8_t ctr, int group_ok)
     status_if_changed();
 }
 
-/* STATE_FD (CAN FD only): one frame = the four parts + COMMIT. Validated like the classic
+/* STATE_FD (CAN FD only): one frame = the five parts + COMMIT. Validated like the classic
  * path (length, cmd) and stricter on the reserved bytes (must be 0: a non-zero byte means a
  * sender with a newer layout). An invalid frame is ignored whole (BAD_FRAME), a
  * half-assembled classic step is left as it is. A valid STATE_FD while classic parts are
@@ -303,7 +302,7 @@ static void on_state_fd(const uint8_t *data, uint8_t len)
     uint16_t crc = 0u;
     uint8_t cmd = 0u;
     uint8_t ctr = 0u;
-    uprise_law_in_t in = {0, 0, 0, 0, 0, 0, 0, 0};
+    uprise_law_in_t in = no_input;
 
     if (len != UPRISE_LEN_STATE_FD) {
         app_on_bad_frame();
@@ -319,7 +318,7 @@ static void on_state_fd(const uint8_t *data, uint8_t len)
         return;
     }
     uprise_unpack_state_fd(data, &crc, &ctr, &in.x, &in.xdot, &in.theta, &in.thetadot, &in.x_d,
-                           &in.xdot_d, &in.xddot_d, &in.phi, &seq, &cmd);
+                           &in.xdot_d, &in.xddot_d, &in.phi, &seq, &cmd, &in.phi_ahead);
     if (cmd != UPRISE_CMD_RUN && cmd != UPRISE_CMD_RESET) {
         app_on_bad_frame();
         return;
@@ -368,6 +367,14 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
     case UPRISE_ID_REF_A:
         uprise_unpack_ref_a(data, &g.in.xddot_d, &g.in.phi);
         g.parts |= PART_REF_A;
+        break;
+    case UPRISE_ID_REF_P:
+        if (uprise_reserved_zero_ref_p(data) == 0) {
+            app_on_bad_frame(); /* a sender with a newer layout: drops the pending parts */
+            return;
+        }
+        uprise_unpack_ref_p(data, &g.in.phi_ahead);
+        g.parts |= PART_REF_P;
         break;
     case UPRISE_ID_COMMIT: {
         uint16_t seq = 0u;

@@ -14,7 +14,7 @@
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
     static const uint32_t ids[8] = {UPRISE_ID_STATE_X, UPRISE_ID_STATE_TH, UPRISE_ID_REF_X, UPRISE_ID_REF_A,
-                                    UPRISE_ID_COMMIT, UPRISE_ID_STATE_FD, UPRISE_ID_TORQUE, 0u};
+                                    UPRISE_ID_REF_P, UPRISE_ID_COMMIT, UPRISE_ID_STATE_FD, 0u};
     size_t i = 0;
     uint8_t parts[UPRISE_E2E_PARTS_LEN];
     memset(parts, 0, sizeof parts);
@@ -47,6 +47,11 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         i += take;
         if (id >= UPRISE_ID_STATE_X && id <= UPRISE_ID_REF_A && len == 8u) {
             memcpy(&parts[8u * (id - UPRISE_ID_STATE_X)], buf, 8u);
+        } else if (id == UPRISE_ID_REF_P && len == 8u) {
+            if (protect) {
+                memset(&buf[4], 0, 4u);        /* reserved bytes: 0, as an authentic sender writes them */
+            }
+            memcpy(&parts[32], buf, 4u);
         }
         if (protect && id == UPRISE_ID_COMMIT) {
             uint16_t c = uprise_parts_crc(parts);

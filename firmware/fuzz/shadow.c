@@ -18,7 +18,7 @@ size_t shadow_log_len;
 
 static struct {
     uint8_t parts;         /* bit per part id received valid since the last COMMIT */
-    int32_t in[8];         /* x xdot theta thetadot x_d xdot_d xddot_d phi */
+    int32_t in[9];         /* x xdot theta thetadot x_d xdot_d xddot_d phi phi_ahead */
     int latched;           /* a fault that only cmd = 1 clears */
     int in_step;           /* a COMMIT / STATE_FD is being handled */
     int step_ok;           /* ... and its step is valid and fresh */
@@ -66,8 +66,8 @@ static int ctr_ok(unsigned ctr, int *valid, unsigned *last, unsigned mod, unsign
 /* COMMIT.parts_crc over the parts the model holds. */
 static int parts_crc_ok(const uint8_t *commit)
 {
-    uint8_t b[32];
-    for (int i = 0; i < 8; i++) {
+    uint8_t b[36];
+    for (int i = 0; i < 9; i++) {
         uint32_t u = (uint32_t)m.in[i];
         b[4 * i] = (uint8_t)u;
         b[4 * i + 1] = (uint8_t)(u >> 8);
@@ -110,9 +110,15 @@ static int64_t mag(int32_t v) { return v < 0 ? -(int64_t)v : (int64_t)v; }
 /* The envelope as the configuration states it (docs/fixed-point.md), not as the law codes it. */
 static int in_envelope(const int32_t *v)
 {
-    static const int64_t env[8] = {UPRISE_ENV_X, UPRISE_ENV_XDOT, UPRISE_ENV_THETA, UPRISE_ENV_THETADOT,
-                                   UPRISE_ENV_X_D, UPRISE_ENV_XDOT_D, UPRISE_ENV_XDDOT_D, UPRISE_ENV_PHI};
-    for (int i = 0; i < 8; i++) {
+    static const int64_t env[9] = {UPRISE_ENV_X, UPRISE_ENV_XDOT, UPRISE_ENV_THETA, UPRISE_ENV_THETADOT,
+                                   UPRISE_ENV_X_D, UPRISE_ENV_XDOT_D, UPRISE_ENV_XDDOT_D, UPRISE_ENV_PHI,
+                                   UPRISE_ENV_PHI_AHEAD};
+#ifdef UPRISE_LAW_PREVIEW
+    const int n_read = 9;
+#else
+    const int n_read = 8;      /* a law without preview ignores phi_ahead */
+#endif
+    for (int i = 0; i < n_read; i++) {
         if (v[i] == INT32_MIN || mag(v[i]) > env[i]) {
             return 0;
         }
@@ -167,15 +173,19 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
     case UPRISE_ID_STATE_TH: part = 1; break;
     case UPRISE_ID_REF_X: part = 2; break;
     case UPRISE_ID_REF_A: part = 3; break;
+    case UPRISE_ID_REF_P: part = 4; break;
     default: break;
     }
-    if (part >= 0 && len == 8u) {
+    /* REF_P carries one input and reserved bytes 4-7 that must be 0 (else a bad frame) */
+    if (part >= 0 && len == 8u && (part < 4 || (data[4] | data[5] | data[6] | data[7]) == 0u)) {
         if (m.parts == 0) {
             m.parts_age = 0;
         }
         m.parts |= (uint8_t)(1u << part);
         m.in[2 * part] = get_i32(data);
-        m.in[2 * part + 1] = get_i32(data + 4);
+        if (part < 4) {
+            m.in[2 * part + 1] = get_i32(data + 4);
+        }
         real_app_on_frame(id, data, len);
         return;
     }
@@ -191,7 +201,7 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
         }
         accept_seq(seq);
         m.step_ctr = ctr;
-        if (m.parts == 0xFu && parts_crc_ok(data)) {
+        if (m.parts == 0x1Fu && parts_crc_ok(data)) {
             begin_step(m.in, data[4], seq);
         } else {              /* INCOMPLETE or parts != parts_crc: no torque, nothing latched or cleared */
             m.in_step = 1;
@@ -205,15 +215,16 @@ void app_on_frame(uint32_t id, const uint8_t *data, uint8_t len)
     }
     if (id == UPRISE_ID_STATE_FD && len == 48u && uprise_e2e_check_state_fd(data, &ctr) == UPRISE_E2E_OK) {
         int zero = 1;
-        for (unsigned i = 38u; i < 48u; i++) {
+        for (unsigned i = 42u; i < 48u; i++) {
             zero &= data[i] == 0u;
         }
         if (zero && data[37] <= 1u && ctr_ok(ctr, &m.ctr_valid_fd, &m.last_ctr_fd, 256u,
                                              UPRISE_E2E_MAX_DELTA_P05, data[37])) {
-            int32_t in[8];
+            int32_t in[9];
             for (int i = 0; i < 8; i++) {
                 in[i] = get_i32(data + 3 + 4 * i);
             }
+            in[8] = get_i32(data + 38);   /* phi_ahead, after seq and cmd */
             uint16_t seq = (uint16_t)(data[35] | (data[36] << 8));
             drop_parts();
             if (!fresh(seq, data[37])) {

@@ -182,6 +182,7 @@ def run_engine(lib, trace, link, kind_fd, scenario, qformats, *, realtime: bool,
     r.abort_after_silent = abort_after_silent
     for i, key in enumerate((*LAW_INPUTS, "tau")):
         r.q[i] = qformats[key]
+    r.preview = cfg.law.preview
     r.first_cmd = 1
     r.n_seg = len(slopes)
     r.ends, r.slopes = ptr("double *", ends), ptr("double *", slopes)

@@ -30,7 +30,7 @@
 #include "serlink.h"
 #include "uprise_proto.h"
 
-#define MAX_REQ 5
+#define MAX_REQ 6   /* the five parts and COMMIT (hil.codec.REQUEST_MESSAGES) */
 /* eng_run_t.q holds the inputs' formats and tau's (engine_api.h): the contract's size. */
 typedef char eng_q_fits[(sizeof ((eng_run_t *)0)->q / sizeof(int32_t) == IN_N + 1) ? 1 : -1];
 
@@ -243,7 +243,7 @@ static void put_record(uint8_t *payload, size_t *off, uint32_t id, const uint8_t
 static int send_step(eng_run_t *r, const int32_t *raw, uint16_t seq, uint8_t cmd)
 {
     static const uint32_t ids[MAX_REQ] = {UPRISE_ID_STATE_X, UPRISE_ID_STATE_TH, UPRISE_ID_REF_X,
-                                          UPRISE_ID_REF_A, UPRISE_ID_COMMIT};
+                                          UPRISE_ID_REF_A, UPRISE_ID_REF_P, UPRISE_ID_COMMIT};
     uint8_t d[MAX_REQ][UPRISE_FRAME_LEN];
     double t = eng_now();
     if (r->link == ENG_LINK_CANFD) {
@@ -253,7 +253,8 @@ static int send_step(eng_run_t *r, const int32_t *raw, uint16_t seq, uint8_t cmd
         f.len = UPRISE_LEN_STATE_FD;
         f.flags = CANFD_BRS;
         uprise_pack_state_fd(f.data, 0u, 0u, raw[SIG_X], raw[SIG_XDOT], raw[SIG_THETA], raw[SIG_THETADOT],
-                             raw[SIG_X_D], raw[SIG_XDOT_D], raw[SIG_XDDOT_D], raw[SIG_PHI], seq, cmd);
+                             raw[SIG_X_D], raw[SIG_XDOT_D], raw[SIG_XDDOT_D], raw[SIG_PHI], seq, cmd,
+                             raw[SIG_PHI_AHEAD]);
         g_ctr_fd = (uint8_t)(g_ctr_fd + 1u);
         uprise_e2e_protect_state_fd(f.data, g_ctr_fd);
         g_expect_ctr = g_reply_seq = (int)(g_ctr_fd % UPRISE_E2E_P11_COUNTER_MOD);
@@ -265,13 +266,13 @@ static int send_step(eng_run_t *r, const int32_t *raw, uint16_t seq, uint8_t cmd
     uprise_pack_state_th(d[1], raw[SIG_THETA], raw[SIG_THETADOT]);
     uprise_pack_ref_x(d[2], raw[SIG_X_D], raw[SIG_XDOT_D]);
     uprise_pack_ref_a(d[3], raw[SIG_XDDOT_D], raw[SIG_PHI]);
+    uprise_pack_ref_p(d[4], raw[SIG_PHI_AHEAD]);
     uint8_t parts[UPRISE_E2E_PARTS_LEN];
-    for (int i = 0; i < 4; i++) {
-        memcpy(&parts[8 * i], d[i], UPRISE_FRAME_LEN);
-    }
-    uprise_pack_commit(d[4], 0u, 0u, seq, cmd, uprise_parts_crc(parts));
+    uprise_pack_parts(parts, raw[SIG_X], raw[SIG_XDOT], raw[SIG_THETA], raw[SIG_THETADOT], raw[SIG_X_D],
+                      raw[SIG_XDOT_D], raw[SIG_XDDOT_D], raw[SIG_PHI], raw[SIG_PHI_AHEAD]);
+    uprise_pack_commit(d[5], 0u, 0u, seq, cmd, uprise_parts_crc(parts));
     g_ctr_commit = (uint8_t)((g_ctr_commit + 1u) % UPRISE_E2E_P11_COUNTER_MOD);
-    uprise_e2e_protect_commit(d[4], g_ctr_commit);
+    uprise_e2e_protect_commit(d[5], g_ctr_commit);
     g_expect_ctr = g_reply_seq = g_ctr_commit;
     for (int i = 0; i < MAX_REQ; i++) {
         log_frame(r, ids[i], d[i], UPRISE_FRAME_LEN, 0, t);
@@ -293,7 +294,7 @@ static int send_step(eng_run_t *r, const int32_t *raw, uint16_t seq, uint8_t cmd
     uint8_t payload[SERLINK_MAX_PAYLOAD];
     uint8_t wire[SERLINK_MAX_WIRE];
     size_t off = 0u;
-    for (int i = 0; i < MAX_REQ; i++) { /* 5 x 11 bytes: one packet (the Python link packs alike) */
+    for (int i = 0; i < MAX_REQ; i++) { /* 6 x 11 bytes: one packet (the Python link packs alike) */
         put_record(payload, &off, ids[i], d[i], UPRISE_FRAME_LEN);
     }
     size_t n = serlink_encode(payload, off, wire, sizeof wire);
@@ -431,7 +432,7 @@ int eng_run(eng_run_t *r)
         r->anchor = r->t0;
         r->started = 1;
     }
-    const double q_tau = ldexp(1.0, -r->q[8]);
+    const double q_tau = ldexp(1.0, -r->q[IN_N]);
     for (; r->k < r->n_steps; r->k++) {
         const int64_t k = r->k;
         double *s = r->state;
@@ -452,6 +453,9 @@ int eng_run(eng_run_t *r)
             in[SIG_XDOT_D] = r->ref[k * 3 + 1];
             in[SIG_XDDOT_D] = r->ref[k * 3 + 2];
             in[SIG_PHI] = plant_phi(s[0], r->ends, r->slopes, r->n_seg);
+            in[SIG_PHI_AHEAD] = r->preview > 0 ? plant_phi(s[0] + r->preview * in[SIG_XDOT_D], r->ends, r->slopes,
+                                                           r->n_seg)
+                                               : in[SIG_PHI];
             for (int i = 0; i < IN_N; i++) {
                 raw[i] = eng_quantise(in[i], r->q[i]);
             }

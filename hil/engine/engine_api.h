@@ -54,7 +54,8 @@ typedef struct {
     double deadline;       /* s: a reply later than this after sending is late */
     double spin;           /* real time: sleep until this long before the period, then spin */
     int64_t abort_after_silent;
-    int32_t q[9];          /* fraction bits: x xdot theta thetadot x_d xdot_d xddot_d phi tau */
+    int32_t q[10];         /* fraction bits: x xdot theta thetadot x_d xdot_d xddot_d phi phi_ahead tau */
+    double preview;        /* law.preview, s: phi_ahead = phi(x + preview * xdot_d) when > 0, else phi */
     int32_t first_cmd;     /* cmd of step 0 (1 = RESET: clears faults latched before the run) */
     int32_t n_seg;         /* terrain: segment i covers [ends[i-1], ends[i]) */
     const double *ends;    /* n_seg - 1 */
@@ -65,8 +66,8 @@ typedef struct {
     double state[4];       /* x, xdot, theta, thetadot: initial, then current */
     /* -- trace, one row per step, preallocated by the caller ------------------------- */
     double *tr_state;      /* n x 4: true state at the start of the step */
-    double *tr_in;         /* n x 8: the physical law inputs (theta with noise) */
-    int32_t *tr_raw;       /* n x 8: what went on the wire */
+    double *tr_in;         /* n x 9: the physical law inputs (theta with noise) */
+    int32_t *tr_raw;       /* n x 9: what went on the wire */
     int32_t *tr_tau;       /* n: raw torque of TORQUE(seq), 0 without a reply */
     uint8_t *tr_flags;
     uint8_t *tr_fault;

@@ -17,6 +17,7 @@
  * xdot_d  | 27 | m/s     | +-4           raw 536870912    | 7.45e-09
  * xddot_d | 27 | m/s^2   | +-4           raw 536870912    | 7.45e-09
  * phi     | 31 | rad     | +-0.35        raw 751619277    | 4.66e-10
+ * phi_ahead| 31 | rad     | +-0.35        raw 751619277    | 4.66e-10
  * x - x_d must also satisfy |x - x_d| <= 4 m (raw 4194304).
  *
  * Output: tau (N m, Q26) saturated to +-12 N m (raw 805306368), flags:
@@ -49,6 +50,7 @@ extern "C" {
 #define UPRISE_Q_XDOT_D 27
 #define UPRISE_Q_XDDOT_D 27
 #define UPRISE_Q_PHI 31
+#define UPRISE_Q_PHI_AHEAD 31
 #define UPRISE_Q_TAU 26
 
 #define UPRISE_ENV_X 536870912
@@ -59,6 +61,7 @@ extern "C" {
 #define UPRISE_ENV_XDOT_D 536870912
 #define UPRISE_ENV_XDDOT_D 536870912
 #define UPRISE_ENV_PHI 751619277
+#define UPRISE_ENV_PHI_AHEAD 751619277
 #define UPRISE_ENV_X_ERR 4194304
 
 #define UPRISE_CONTROL_HZ 1000u
@@ -76,6 +79,7 @@ typedef struct {
     int32_t xdot_d;                        /* m/s, Q27: velocity set-point */
     int32_t xddot_d;                       /* m/s^2, Q27: acceleration set-point */
     int32_t phi;                           /* rad, Q31: slope angle under the robot, positive uphill */
+    int32_t phi_ahead;                     /* rad, Q31: slope angle at x + law.preview * xdot_d, the slope the robot is about to reach; equals phi when the law has no preview */
 } uprise_law_in_t;
 
 typedef struct {
