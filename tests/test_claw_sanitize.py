@@ -29,9 +29,9 @@ SCRIPT = textwrap.dedent("""
     raw = law.quantize(states(cfg, "random", 20000, seed=1))
     law.step_batch(raw)
     law.step_batch(law.quantize(states(cfg, "random", 20000, seed=2) * 1.5))
-    law.step_batch(rng.integers(-2**31, 2**31, size=(20000, 8)).astype(np.int32))
+    law.step_batch(rng.integers(-2**31, 2**31, size=(20000, 9)).astype(np.int32))
     edge = np.array([-2**31, -2**31 + 1, -1, 0, 1, 2**31 - 1], dtype=np.int64)
-    law.step_batch(rng.choice(edge, size=(20000, 8)).astype(np.int32))
+    law.step_batch(rng.choice(edge, size=(20000, 9)).astype(np.int32))
     if law.stateful:
         law.step_batch(raw, rng.random(20000) < 0.01)
     for p in law.manifest["probes"]:

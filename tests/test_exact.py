@@ -190,7 +190,7 @@ def app(law_dir, tmp_path_factory):
 
 
 def _step(lib, codec, seq, cmd=0):
-    raw = {k: 0 for k in ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")}
+    raw = {k: 0 for k in ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi", "phi_ahead")}
     raw["theta"] = codec.quantise("theta", 0.05)
     for can_id, data in codec.request_frames(raw, seq, cmd=cmd):
         lib.app_on_frame(can_id, data, len(data))

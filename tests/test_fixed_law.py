@@ -38,6 +38,16 @@ def ref(cfg):
     return make_controller(cfg, "tss")
 
 
+@pytest.fixture(scope="module", params=["paper", "preview"])
+def pure(request, cfg):
+    """(law, reference, inputs the law reads) of a pure law: the shipped one, and the same with a
+    slope preview (law.preview = 0.3 s: theta_d from phi_ahead, which it then also checks)."""
+    from codegen.numeric import law_reads
+
+    c = cfg if request.param == "paper" else cfg.replace(law={"preview": 0.3})
+    return load(c, "fixed"), make_controller(c, "tss"), law_reads(c)
+
+
 def _compare(law, ref, phys):
     raw = law.quantize(phys)
     tau, flags = law.step_batch(raw)
@@ -109,8 +119,7 @@ def test_quantize_rounding():
 
 def _env_strategy(law, frac=1.0):
     e = law.envelope_raw
-    lims = [e["x"], e["xdot"], e["theta"], e["thetadot"], e["x_d"], e["xdot_d"], e["xddot_d"], e["phi"]]
-    return st.tuples(*[st.integers(-int(v * frac), int(v * frac)) for v in lims])
+    return st.tuples(*[st.integers(-int(e[n] * frac), int(e[n] * frac)) for n in ORDER])
 
 
 def _inside(law, r):
@@ -119,12 +128,13 @@ def _inside(law, r):
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
-def test_odd_symmetry(law, data):
-    """Negating every input (phi included) negates the exact law; on flat ground phi = 0 too.
-    The C law is odd up to its rounding: |tau(-u) + tau(u)| <= 2 * error bound."""
+def test_odd_symmetry(pure, data):
+    """Negating every input (phi, phi_ahead included) negates the exact law; on flat ground phi =
+    phi_ahead = 0 too. The C law is odd up to its rounding: |tau(-u) + tau(u)| <= 2 * error bound."""
+    law = pure[0]
     r = list(data.draw(_env_strategy(law)))
     if data.draw(st.booleans()):
-        r[7] = 0
+        r[7] = r[8] = 0
     t1, f1 = law.step(r)
     t2, f2 = law.step([-v for v in r])
     assert f1 == f2
@@ -133,14 +143,16 @@ def test_odd_symmetry(law, data):
 
 
 @settings(max_examples=300, deadline=None)
-@given(r=st.lists(st.integers(INT32_MIN, INT32_MAX), min_size=8, max_size=8))
-def test_any_input_is_safe(law, r):
-    """Arbitrary raw ints: never a wrap, the documented flags, tau 0 outside the envelope."""
+@given(r=st.lists(st.integers(INT32_MIN, INT32_MAX), min_size=9, max_size=9))
+def test_any_input_is_safe(pure, r):
+    """Arbitrary raw ints: never a wrap, the documented flags, tau 0 outside the envelope (of the
+    inputs the law reads: phi_ahead only with a preview)."""
+    law, _ref, reads = pure
     tau, flags = law.step(r)
     e = law.envelope_raw
-    lims = [e["x"], e["xdot"], e["theta"], e["thetadot"], e["x_d"], e["xdot_d"], e["xddot_d"], e["phi"]]
-    rejected = any(v == INT32_MIN for v in r)
-    outside = rejected or any(abs(v) > lim for v, lim in zip(r, lims)) or abs(r[0] - r[4]) > e["x_err"]
+    read = [(v, e[n]) for v, n in zip(r, ORDER) if n in reads]
+    rejected = any(v == INT32_MIN for v, _lim in read)
+    outside = rejected or any(abs(v) > lim for v, lim in read) or abs(r[0] - r[4]) > e["x_err"]
     assert bool(flags & FLAG_REJECTED) == rejected
     assert bool(flags & FLAG_ENVELOPE) == outside
     assert not flags & FLAG_OVERFLOW
@@ -153,8 +165,9 @@ def test_any_input_is_safe(law, r):
 
 @settings(max_examples=300, deadline=None)
 @given(data=st.data())
-def test_saturation_never_wraps(law, ref, data):
+def test_saturation_never_wraps(pure, data):
     """Inside the envelope the sign of tau is the reference's whenever |tau_ref| is clear of 0."""
+    law, ref, _reads = pure
     r = list(data.draw(_env_strategy(law)))
     if not _inside(law, r):
         r[4] = r[0]
@@ -166,11 +179,12 @@ def test_saturation_never_wraps(law, ref, data):
         assert np.sign(got) == np.sign(want) and abs(want) >= law.tau_limit_raw * 2.0 ** -law.q_tau - law.error_bound
 
 
-def test_envelope_edges(law, ref):
+def test_envelope_edges(pure):
+    law, ref, reads = pure
     e = law.envelope_raw
-    base = [0] * 8
+    base = [0] * len(ORDER)
     for i, n in enumerate(ORDER):
-        for v, inside in ((e[n], True), (-e[n], True), (e[n] + 1, False), (-e[n] - 1, False)):
+        for v, inside in ((e[n], True), (-e[n], True), (e[n] + 1, n not in reads), (-e[n] - 1, n not in reads)):
             r = list(base)
             r[i] = v
             if n == "x":
@@ -179,12 +193,16 @@ def test_envelope_edges(law, ref):
                 r[0] = v if abs(v) <= e["x"] else 0
             tau, flags = law.step(r)
             assert bool(flags & FLAG_ENVELOPE) == (not inside), (n, v)
-            if inside:
+            if inside and abs(v) <= e[n]:
                 assert abs(law.dequantize_tau(tau) - ref.torque(*law.dequantize(np.array(r)))) <= TOL
     # |x - x_d| just inside / outside
-    assert law.step([e["x_err"], 0, 0, 0, 0, 0, 0, 0])[1] & FLAG_ENVELOPE == 0
-    assert law.step([e["x_err"] + 1, 0, 0, 0, 0, 0, 0, 0])[1] & FLAG_ENVELOPE
-    assert law.step([INT32_MIN, 0, 0, 0, 0, 0, 0, 0]) == (0, FLAG_ENVELOPE | FLAG_REJECTED)
+    rest = [0] * (len(ORDER) - 1)
+    assert law.step([e["x_err"], *rest])[1] & FLAG_ENVELOPE == 0
+    assert law.step([e["x_err"] + 1, *rest])[1] & FLAG_ENVELOPE
+    assert law.step([INT32_MIN, *rest]) == (0, FLAG_ENVELOPE | FLAG_REJECTED)
+    # phi_ahead = "no value" is refused by a law that reads it, ignored by one that does not
+    flags = law.step([*rest, INT32_MIN])[1]
+    assert flags == ((FLAG_ENVELOPE | FLAG_REJECTED) if "phi_ahead" in reads else flags & FLAG_SATURATED)
 
 
 # ---- the approximations, densely against numpy (through the C probes) ----------------------

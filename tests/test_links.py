@@ -161,7 +161,7 @@ def test_serial_pty_round_trip(tmp_path, prefix, delivered):
 
 
 def test_serial_socket_sets_nodelay_and_splits_big_sends():
-    """socket:// (QEMU's TCP serial): TCP_NODELAY on our side; >64 bytes become two packets."""
+    """socket:// (QEMU's TCP serial): TCP_NODELAY on our side; >66 bytes become two packets."""
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
     srv.listen(1)
@@ -186,11 +186,11 @@ def test_serial_socket_sets_nodelay_and_splits_big_sends():
         link = parse_link(f"serial:socket://127.0.0.1:{port}")
         sock = link.ser._socket
         assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
-        frames = [(0x120 + i, bytes([i] * 8)) for i in range(7)]  # 77 bytes of records
+        frames = [(0x120 + i, bytes([i] * 8)) for i in range(8)]  # 88 bytes of records
         link.send_frames(frames)
         assert link.recv(2.0) == (0x131, bytes(8))
         t.join(2.0)
-        assert [len(p) for p in got["packets"]] == [5, 2]
+        assert [len(p) for p in got["packets"]] == [6, 2]   # max_payload 66 = 6 records
         assert [f for p in got["packets"] for f in p] == frames
         with pytest.raises(LinkError, match="serial:socket://"):
             link.recv(1.0)  # the server hung up: one-line error, not a hang

@@ -82,7 +82,7 @@ def _constant_disturbance_run(cfg, d):
                              disturbances=(type(sc.disturbances[0])(0.0, 100.0, d),), duration=3.0)
     law = make_law(cfg)
     loop = ClosedLoop(sc)
-    run_loop(loop, lambda o: law(*o.law_inputs(), o.phi_ahead))
+    run_loop(loop, lambda o: law(*o.law_inputs()))
     return law.z + law.L * loop.state[1]            # d_hat of the step after the last
 
 

@@ -112,10 +112,10 @@ def run_cli(tmp_path, mode, *extra, steps=40):
 def test_correct_device_passes_and_says_cffi_was_not_checked(tmp_path, capsys):
     rc, rep = run_cli(tmp_path, "ok", "--log", str(tmp_path / "t.log"))
     assert rep["engine"] == "python"          # a virtual bus has no file descriptor
-    assert rep["bus"]["kind"] == "can" and rep["bus"]["frame_bytes"] == [8] * 6
-    assert rep["bus"]["load_worst_pct"] == 162.0   # the full-precision classic profile at 500 kbit/s
+    assert rep["bus"]["kind"] == "can" and rep["bus"]["frame_bytes"] == [8] * 7
+    assert rep["bus"]["load_worst_pct"] == 189.0   # the full-precision classic profile at 500 kbit/s
     cap = capsys.readouterr()
-    assert "162.0 % of 500 kbit/s" in cap.err and "warning" in cap.err
+    assert "189.0 % of 500 kbit/s" in cap.err and "warning" in cap.err
     assert rc == 0, rep["failures"]
     assert rep["pass"] and rep["steps"] == 40 and rep["replies"] == 40
     assert rep["reference_check"]["max_abs_err"] <= 2.0 ** -rep["qformats"]["tau"]
