@@ -193,6 +193,7 @@ def manifest(cfg, d: Design, files: dict[str, str], extra: dict[str, str]) -> di
         "config_source": Path(cfg.source).name if cfg.source else "<built-in>",
         "qformats": d.qformats,
         "envelope_raw": dict(d.env_raw, x_err=d.x_err_raw),
+        "inputs_checked": list(numeric.law_reads(cfg)),   # phi_ahead only with law.preview > 0
         "tau_limit_raw": d.tau_limit_raw,
         "theta_fall_raw": d.theta_fall_raw,
         "control_hz": cfg.rate.control_hz,

@@ -35,6 +35,15 @@ class Manifest:
     def path(self) -> Path:
         return self.folder / FILE
 
+    @property
+    def inputs_checked(self) -> tuple[str, ...]:
+        """The inputs the law reads and checks against the envelope (phi_ahead only with a
+        slope preview, codegen.numeric.law_reads); an older manifest: the first eight."""
+        got = self.data.get("inputs_checked")
+        if isinstance(got, list) and all(n in signals.NAMES for n in got):
+            return tuple(got)
+        return tuple(n for n in signals.NAMES if n != "phi_ahead")
+
     def check_config(self, cfg, also_accept=(), what: str = "--law") -> None:
         """One-line error unless the law was generated from ``cfg`` (or an accepted digest)."""
         if self.config_sha256 not in (cfg.digest(), *also_accept):

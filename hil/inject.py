@@ -379,7 +379,7 @@ class InjectingLink(Link):
                           f"{name} raw {raw} beyond the envelope +-{env}")
 
     def _do_nonfinite(self, k, it, frames):
-        name = self.rng.choice(LAW_INPUTS)
+        name = self.rng.choice([n for n in LAW_INPUTS if n in self.env_raw])   # the inputs the law checks
         self._state_fault(k, frames, "nonfinite", name, -(2 ** 31), "latch_rejected",
                           f"{name} = INT32_MIN (a non-finite state on the wire)")
 

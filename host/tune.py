@@ -114,7 +114,7 @@ ABLATION = [   # (label, config file, overrides on it)
     ("paper + observer + preview 0.3 s", "paper", {"law": {"observer_gain": 10.0, "preview": 0.3}}),
     ("... + epsilon 2", "paper", {"controller": {"epsilon": 2.0}, "law": {"observer_gain": 10.0, "preview": 0.3}}),
     ("... + boundary 3 = robust-preview.toml", "robust-preview", {}),
-    ("robust.toml (no preview: what the C law carries)", "robust", {}),
+    ("robust.toml (no preview)", "robust", {}),
     ("robust-preview without the observer", "robust-preview", {"law": {"observer_gain": 0.0}}),
     ("robust-preview without the boundary layer", "robust-preview", {"law": {"boundary": 1.0}}),
     ("robust-preview with epsilon 1 (paper)", "robust-preview", {"controller": {"epsilon": 1.0}}),

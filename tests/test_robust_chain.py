@@ -19,6 +19,7 @@ from host.sim import ClosedLoop, simulate
 from test_hil_e2e import PAUSE_S, StallingLink
 
 ROBUST = load_config(CONFIG_DIR / "robust.toml")
+PREVIEW = load_config(CONFIG_DIR / "robust-preview.toml")
 PAPER = load_config()
 
 
@@ -27,8 +28,12 @@ def law():
     return claw.load(ROBUST)
 
 
+@pytest.fixture(scope="module")
+def preview_law():
+    return claw.load(PREVIEW)
+
+
 @pytest.mark.parametrize("overrides,arith,message", [
-    ({"preview": 0.3}, "fixed", r"law\.preview: the slope preview needs phi ahead"),
     ({"theta_d_bandwidth": 5.0}, "fixed", r"law\.theta_d_bandwidth: the theta_d filter is in the float reference only"),
     ({}, "float32", r"law\.observer_gain: the disturbance observer is generated in fixed point only"),
 ])
@@ -39,9 +44,36 @@ def test_generator_refuses_what_it_does_not_carry(overrides, arith, message):
 
 
 def _trace_inputs(law, scenario, cfg):
+    """The law inputs of a simulated run (no preview: phi_ahead = phi)."""
+    assert cfg.law.preview == 0
     tr = simulate(load_scenario(scenario, config=cfg))
-    cols = [tr[c] for c in ("x", "xdot", "theta_meas", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")]
+    cols = [tr[c] for c in ("x", "xdot", "theta_meas", "thetadot", "x_d", "xdot_d", "xddot_d", "phi", "phi")]
     return law.quantize(np.stack(cols, 1))
+
+
+def test_preview_law_reads_phi_ahead_and_keeps_phi_for_the_model(preview_law):
+    """law.preview > 0: theta_d = theta_s(phi_ahead) (the same polynomial as theta_s(phi)), the
+    nominal model keeps phi. Checked against the float law, within the proven bound, where the two
+    slopes differ; without the preview phi_ahead changes nothing."""
+    c = preview_law
+    rng = np.random.default_rng(5)
+    n = 2000
+    phys = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1, 1, n), rng.uniform(-0.6, 0.6, n),
+                            rng.uniform(-3, 3, n), rng.uniform(-2, 2, n), rng.uniform(-1, 1, n),
+                            rng.uniform(-1, 1, n), rng.uniform(-0.3, 0.3, n), rng.uniform(-0.3, 0.3, n)])
+    raw = c.quantize(phys)
+    ref = make_controller(PREVIEW).scalar
+    reset = np.ones(n, dtype=bool)                  # independent steps: each starts the observer afresh
+    tau, flags = c.step_batch(raw, reset)
+    want = np.array([ref.torque_from(None, *p) for p in c.dequantize(raw)])
+    assert not np.any(flags & (claw.FLAG_ENVELOPE | claw.FLAG_REJECTED))
+    assert np.max(np.abs(c.dequantize_tau(tau) - want)) <= c.error_bound
+    same = raw.copy()
+    same[:, 8] = same[:, 7]
+    tau_same, _ = c.step_batch(same, reset)
+    assert np.mean(tau_same != tau) > 0.9            # phi_ahead matters to this law ...
+    nopre = claw.load(ROBUST)
+    np.testing.assert_array_equal(nopre.step_batch(raw, reset)[0], nopre.step_batch(same, reset)[0])  # ... not here
 
 
 def test_stateful_law_and_its_reset(law):
@@ -72,21 +104,26 @@ def test_c_torque_from_its_own_state_is_within_the_proven_bound(law):
     assert np.max(np.abs(d_hat)) > 1.5
 
 
-@pytest.mark.parametrize("scenario", ["robust-stabilize", "robust-terrain"])
-def test_fixed_law_closed_loop_tracks_the_float_law(law, scenario):
-    """Within 1 mm / 1 mrad (issue 13); robust-terrain with robust.toml: the C law has no
-    preview (robust-preview.toml is the float reference only)."""
-    sc = load_scenario(scenario, config=ROBUST)
+@pytest.mark.parametrize("scenario,config", [("robust-stabilize", "robust"), ("robust-terrain", "robust"),
+                                             ("robust-terrain", "robust-preview")])
+def test_fixed_law_closed_loop_tracks_the_float_law(law, preview_law, scenario, config):
+    """Within 1 mm / 1 mrad (issue 13); robust-terrain with its own configuration
+    (robust-preview.toml: the preview through the C law) and with robust.toml (no preview)."""
+    cfg = PREVIEW if config == "robust-preview" else ROBUST
+    c = preview_law if config == "robust-preview" else law
+    sc = load_scenario(scenario, config=cfg)
     ref = simulate(sc)
     loop = ClosedLoop(sc)
-    law.reset()
-    scale = 2.0 ** -law.q_tau
+    c.reset()
+    scale = 2.0 ** -c.q_tau
     while not loop.done:
-        tau, _ = law.step([int(v) for v in law.quantize(np.array(loop.observe().law_inputs()))])
+        tau, _ = c.step([int(v) for v in c.quantize(np.array(loop.observe().law_inputs()))])
         loop.advance(tau * scale)
     got = loop.trace()
-    assert np.max(np.abs(got["x"] - ref["x"])) < 1e-3
-    assert np.max(np.abs(got["theta"] - ref["theta"])) < 1e-3
+    dx, dth = np.max(np.abs(got["x"] - ref["x"])), np.max(np.abs(got["theta"] - ref["theta"]))
+    print(f"\n{scenario} ({config}.toml): C law vs float law in closed loop: max |dx| {dx:.2e} m, "
+          f"|dtheta| {dth:.2e} rad, |dtau| {np.max(np.abs(got['tau'] - ref['tau'])):.2e} N m")
+    assert dx < 1e-3 and dth < 1e-3
 
 
 def test_boundary_layer_in_the_generated_law():
@@ -97,6 +134,7 @@ def test_boundary_layer_in_the_generated_law():
     phys = np.column_stack([rng.uniform(-2, 2, 400), rng.uniform(-1, 1, 400), rng.uniform(-0.6, 0.6, 400),
                             rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), rng.uniform(-1, 1, 400),
                             rng.uniform(-1, 1, 400), rng.uniform(-0.3, 0.3, 400)])
+    phys = np.column_stack([phys, phys[:, 7]])      # phi_ahead = phi (no preview)
     raw = c.quantize(phys)
     tau, _ = c.step_batch(raw)
     want = make_controller(cfg).torque(*c.dequantize(raw).T)
@@ -110,16 +148,50 @@ def robust_law_dir(tmp_path_factory):
     return generate(ROBUST, tmp_path_factory.mktemp("robust-law"))
 
 
-def _run(robust_law_dir, steps, wrap=None):
-    sc = load_scenario("robust-stabilize")
+def _run(robust_law_dir, steps, wrap=None, sc=None, link="pty", raw=None):
+    sc = sc or load_scenario("robust-stabilize")
     law, _ = load_law(str(robust_law_dir), "on", sc.config)
     options = RunOptions(steps=steps, reply_timeout=1.0, tolerance=law.tolerance, check_cffi=True, progress=False)
-    with dut_host.launch(link="pty", law_dir=robust_law_dir, config=sc.config) as spec:
+    with dut_host.launch(link=link, law_dir=robust_law_dir, config=sc.config) as spec:
         with parse_link(spec) as lk:
-            runner = Runner(sc, wrap(lk) if wrap else lk, law, options, label="robust-stabilize")
+            runner = Runner(sc, wrap(lk) if wrap else lk, law, options, label=sc.name)
             rep = runner.run()
             fresh = np.flatnonzero((runner.trace.flags[:runner.trace.steps].astype(int) & FLAG_FRESH) != 0)
+            if raw is not None:
+                raw.append(runner.trace.raw[:runner.trace.steps].copy())
             return rep, runner.trace.columns(sc), fresh
+
+
+@pytest.fixture(scope="module")
+def preview_law_dir(tmp_path_factory):
+    return generate(PREVIEW, tmp_path_factory.mktemp("preview-law"))
+
+
+def _early_kink():
+    """robust-terrain (robust-preview.toml) with its first kink at 2 m instead of 20 m: the
+    robot reaches it within 6 s."""
+    import dataclasses
+    import math
+
+    from host.terrain import Terrain
+
+    sc = load_scenario("robust-terrain")
+    return dataclasses.replace(sc, terrain=Terrain(ends=(2.0,), slopes=(0.0, math.radians(10.0))))
+
+
+def test_firmware_runs_the_preview_bit_exact(preview_law_dir):
+    """The slope preview on the device: phi_ahead travels in REF_P, the firmware's law uses it,
+    every torque is the cffi law's bit for bit (and within the proven bound of the float law)."""
+    sc = _early_kink()
+    raw = []
+    rep, tr, _fresh = _run(preview_law_dir, 6000, sc=sc, raw=raw)
+    assert rep["pass"], rep["failures"]
+    assert rep["cffi_check"]["checked"] == 6000 and rep["cffi_check"]["bit_mismatches"] == 0
+    assert rep["reference_check"]["violations"] == 0
+    ahead = np.flatnonzero(raw[0][:, 8] != raw[0][:, 7])
+    assert len(ahead) > 100 and raw[0][ahead[0], 8] > 0 == raw[0][ahead[0], 7]   # the slope ahead, first
+    ref = simulate(sc)
+    assert np.max(np.abs(tr["x"] - ref["x"][:6000])) < 1e-3
 
 
 def test_firmware_runs_the_stateful_law_bit_exact(robust_law_dir):

@@ -364,7 +364,9 @@ def _injecting(args, link, codec, law, scenario):
     from hil.inject import InjectingLink
     from hil.links import parse_link
 
-    env = law.manifest.envelope_raw if law.manifest is not None else None
+    env = None
+    if law.manifest is not None:     # the inputs the law checks (phi_ahead only with a preview), and x_err
+        env = {k: v for k, v in law.manifest.envelope_raw.items() if k in (*law.manifest.inputs_checked, "x_err")}
     timeout_ms = law.timeout_ms if law.timeout_ms is not None else scenario.config.limits.timeout_ms
     return InjectingLink(link, args.inject_plan, codec, dt=scenario.config.rate.control_dt,
                          device_timeout=timeout_ms / 1e3, envelope_raw=env,
