@@ -258,7 +258,7 @@ def test_foreign_frames_are_filtered_by_the_hardware(can_dut):
     dut, host = can_dut(board="f103")
     assert host.step(1, cmd=1).fault == 0
     # another node's traffic: not in the identifier list, extended, remote
-    host.send([(0x125, bytes(8)), (0x7FF, bytes(8)), (0x120 | 0x10000, bytes(8))])
+    host.send([(0x126, bytes(8)), (0x7FF, bytes(8)), (0x120 | 0x10000, bytes(8))])
     import can
 
     host.bus.send(can.Message(arbitration_id=0x120, is_remote_frame=True, is_extended_id=False, dlc=8))

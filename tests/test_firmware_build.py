@@ -180,6 +180,34 @@ def test_host_step_and_fault_paths(host, law_dir):
     assert torque(rd)[2] == FAULT["NONE"]
 
 
+def test_host_ref_p_is_the_fifth_part(host):
+    """REF_P (phi_ahead) is a part like the other four: a step without it is INCOMPLETE, one
+    with a non-zero reserved byte in it is a bad frame (the step then INCOMPLETE), and
+    COMMIT.parts_crc covers phi_ahead (a changed phi_ahead alone fails the group CRC)."""
+    import struct
+
+    from test_firmware_proto import ID_REF_P, commit
+
+    port, rd = host
+    port.write(packet(step_records(30, ZERO, cmd=1)))
+    assert torque(rd) == (30, 0, FAULT["NONE"], 0)
+    port.write(packet(step_records(31, ZERO, parts=(0, 1, 2, 3))))          # no REF_P
+    assert torque(rd) == (31, 0, FAULT["INCOMPLETE"], 0)
+    recs = step_records(32, ZERO)
+    recs[4] = (ID_REF_P, struct.pack("<iI", 0, 1))                          # reserved byte 4 = 1
+    port.write(packet(recs))
+    seen = rd.until(lambda r: r[0] == ID_TORQUE)
+    assert any(r[0] == ID_STATUS and r[1][2] == FAULT["BAD_FRAME"] for r in seen)
+    assert unpack_torque(seen[-1][1]) == (32, 0, FAULT["INCOMPLETE"], 0)
+    recs = step_records(33, ZERO)
+    recs[4] = (ID_REF_P, struct.pack("<ii", 5, 0))                          # phi_ahead 5, crc over 0
+    recs[5] = (recs[5][0], commit(33, 0, ZERO))
+    port.write(packet(recs))
+    assert torque(rd) == (33, 0, FAULT["E2E_CRC"], 0)
+    port.write(packet(step_records(34, (*ZERO, 5))))                        # the same, sealed right
+    assert torque(rd) == (34, 0, FAULT["NONE"], 0)
+
+
 def test_host_fall_reply_exact(host, law_dir):
     port, rd = host
     fall = law_define(law_dir, "UPRISE_THETA_FALL")

@@ -296,8 +296,11 @@ def run_script(port, script, window=3, timeout_s=5.0):
                     statuses.append(unpack_status(d))
                 elif rid == ID_STATUS_E2E:
                     unpack_status_e2e(d)
-        if i == len(script) and flight and not any(flight):
-            flight.clear()                             # only unanswered packets left at the end
+        if flight and not any(flight) and (i == len(script) or time.monotonic() - last > 0.05):
+            # only unanswered (bad-CRC) packets in flight: at the end, or a window full of them
+            # that no reply will ever free (3 in a row); quiet for 50 ms, they have been consumed
+            flight.clear()
+            last = time.monotonic()
         if got:
             last = time.monotonic()
         elif time.monotonic() - last > timeout_s:

@@ -55,8 +55,10 @@ def test_acceptance_command_passes_with_every_fault_caught_and_reported(tmp_path
 
 def test_every_class_against_the_firmware(tmp_path, law_dir):
     js = tmp_path / "r.json"
+    # the seed: one whose rate faults leave the one-shot items (envelope, nonfinite, kill) unblocked;
+    # the draws depend on the frames per step (seed 7 until REF_P made it six: nonfinite blocked)
     r, rep = hil_run("paper-stabilize", "--dut", "host", "--law", str(law_dir), "--steps", "3000",
-                     "--inject", ALL, "--inject-seed", "7", json_path=js)
+                     "--inject", ALL, "--inject-seed", "1", json_path=js)
     assert r.returncode == 0, r.stdout + r.stderr
     cls = rep["injection"]["classes"]
     assert set(cls) == set(CLASSES)

@@ -71,7 +71,7 @@ def test_worst_found_within_bound_and_tight(law, cfg):
 
 def test_issue_worst_state(law, cfg):
     """The worst case quoted in issue 9 (e3 ~ 0, |thetadot| = 8, phi at the edge)."""
-    r = np.array([[0, 0, 230083925, -536870912, 0, 0, 0, 751619276]])
+    r = np.array([[0, 0, 230083925, -536870912, 0, 0, 0, 751619276, 751619276]])
     tau, flags = law.step_batch(r)
     want = make_controller(cfg, "tss").torque(*law.dequantize(r).T)
     assert flags[0] == 0
@@ -207,7 +207,7 @@ def test_config_bad_codegen_section(tmp_path, section, msg):
 
 def test_envelope_edges_inclusive(law):
     """phi = +-0.35 rad (the envelope's edge) quantises to the raw limit and is accepted."""
-    q = law.quantize(np.array([[0, 0, 0, 0, 0, 0, 0, 0.35], [0, 0, 0, 0, 0, 0, 0, -0.35]]))
+    q = law.quantize(np.array([[0, 0, 0, 0, 0, 0, 0, 0.35, 0.35], [0, 0, 0, 0, 0, 0, 0, -0.35, -0.35]]))
     _tau, flags = law.step_batch(q)
     assert not np.any(flags & FLAG_ENVELOPE)
     assert q[0, 7] == law.envelope_raw["phi"]

@@ -26,7 +26,8 @@ static int32_t rate_from_lsb(int16_t lsb, int q)
 int32_t control_step(int32_t enc_counts, int32_t enc_rate_counts_per_s, int32_t theta_raw, int16_t gyro_lsb,
                      const uprise_law_in_t *reference, uint32_t *flags)
 {
-    uprise_law_in_t in = *reference;          /* x_d, xdot_d, xddot_d, phi from your planner */
+    uprise_law_in_t in = *reference;          /* x_d, xdot_d, xddot_d, phi, phi_ahead from your planner
+                                               * (phi_ahead = phi unless the law has a slope preview) */
     uprise_law_out_t out;
     in.x = x_from_counts(enc_counts);
     in.xdot = x_from_counts(enc_rate_counts_per_s) << (UPRISE_Q_XDOT - UPRISE_Q_X);
@@ -40,7 +41,7 @@ int32_t control_step(int32_t enc_counts, int32_t enc_rate_counts_per_s, int32_t 
 #ifdef UPRISE_EXAMPLE_MAIN
 int main(void)
 {
-    const uprise_law_in_t ref = {0, 0, 0, 0, 0, 0, 0, 0};
+    const uprise_law_in_t ref = {0, 0, 0, 0, 0, 0, 0, 0, 0};
     uint32_t flags = 0;
     /* upright, at rest, on the reference: no torque needed */
     int32_t tau = control_step(0, 0, 0, 0, &ref, &flags);
