@@ -132,8 +132,7 @@ DEFECTS = [
            "the C P11 CRC starts at 0xFF (CRC-8 J1850's catalogue init) instead of P11's 0x00"),
     # issue 13: the slope preview on the wire
     Defect("preview-reads-phi", "codegen/numeric.py",
-           'thd = b.poly(tdp, pha, "thd", "theta_d(phi_ahead)" if preview else "theta_d(phi)")',
-           'thd = b.poly(tdp, ph, "thd", "theta_d(phi_ahead)" if preview else "theta_d(phi)")',
+           'qin["phi_ahead"], "in->phi_ahead")', 'qin["phi_ahead"], "in->phi")',
            ("tests/test_robust_chain.py::test_preview_law_reads_phi_ahead_and_keeps_phi_for_the_model",),
            "the generated law with a preview takes theta_d from phi, not phi_ahead"),
     Defect("ref-p-not-a-part", "firmware/app/app.c",
