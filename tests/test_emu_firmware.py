@@ -374,5 +374,5 @@ def test_acceptance_command_over_vcan0(board, law_dir, tmp_path):
     assert rep["cffi_check"]["bit_mismatches"] == 0
     p = rep["device_profile"]
     assert p["replies"] == n and p["law_cycles"]["max"] > 0 and p["stack_high_water_bytes"] > 0
-    assert p["can"]["rx_frames"] == 5 * n and p["violations"] == []
+    assert p["can"]["rx_frames"] == 6 * n and p["violations"] == []      # five parts + COMMIT a step
     print("\n" + "\n".join(line for line in r.stdout.splitlines() if "steps/s" in line or "emulator" in line))

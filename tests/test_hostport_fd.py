@@ -21,7 +21,8 @@ from hil import dut_host
 pytestmark = pytest.mark.vcan
 
 ID_STATE_FD = 0x128
-STATE = (1000, -2000, 1 << 24, -(1 << 20), 5000, 300, -700, 1 << 22)  # raw, well inside the envelope
+# raw, well inside the envelope; phi_ahead (the 9th) below 2^16: its bytes 2-3 (STATE_FD 40-41) are 0
+STATE = (1000, -2000, 1 << 24, -(1 << 20), 5000, 300, -700, 1 << 22, 1 << 14)
 
 
 _fd_ctr = [255]
@@ -34,7 +35,7 @@ def state_fd(seq, state=STATE, cmd=0, reserved=b"", length=48):
 
     _fd_ctr[0] = (_fd_ctr[0] + 1) & 0xFF
     FD_CTR_SEQ[_fd_ctr[0] % 15] = seq & 0xFFFF
-    d = bytearray(struct.pack("<3x8iHB", *state, seq & 0xFFFF, cmd) + (reserved or bytes(10)))
+    d = bytearray(struct.pack("<3x8iHBi", *state[:8], seq & 0xFFFF, cmd, state[8]) + (reserved or bytes(6)))
     d[2] = _fd_ctr[0]
     p05.e2e_p05_protect(d, E2E_ID["STATE_FD"], increment_counter=False)
     return (bytes(d) + bytes(64))[:length]
@@ -142,7 +143,7 @@ def dut(exe):
 
 def test_state_fd_step_is_bit_exact_and_echoes_seq(dut, claw):
     assert dut.info == {"can": "vcan0", "fd": True, "spec": "socketcan:vcan0,fd"}
-    names = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
+    names = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi", "phi_ahead")
     # 65535 is a jump: RESET resynchronises there; then 0 is the next seq (wraps, in window)
     for seq, scale in [(1, 1), (2, -1), (65535, 3), (0, 2)]:
         st = tuple(v * scale for v in STATE)
@@ -157,8 +158,8 @@ def test_state_fd_step_is_bit_exact_and_echoes_seq(dut, claw):
     ("length 40 (no FD length: a raw canfd_frame)", state_fd(5, length=40)),
     ("length 32", state_fd(5, length=32)),
     ("length 64", state_fd(5, length=64)),
-    ("reserved byte 38 != 0", state_fd(5, reserved=b"\x01" + bytes(9))),
-    ("reserved byte 47 != 0", state_fd(5, reserved=bytes(9) + b"\x80")),
+    ("reserved byte 42 != 0", state_fd(5, reserved=b"\x01" + bytes(5))),
+    ("reserved byte 47 != 0", state_fd(5, reserved=bytes(5) + b"\x80")),
     ("cmd 7", state_fd(5, cmd=7)),
 ], ids=lambda v: v if isinstance(v, str) else "")
 def test_bad_state_fd_is_bad_frame_without_torque(dut, what, data):
@@ -180,7 +181,8 @@ def test_bad_state_fd_is_bad_frame_without_torque(dut, what, data):
 
 def test_python_can_rounds_40_bytes_up_to_48(dut):
     """What a sender of 40 bytes gets through python-can: a 48-byte frame, zero padded --
-    valid (bytes 40-47 are reserved = 0), so it runs. Documents why the test above writes
+    valid (bytes 40-41, the top of STATE's small phi_ahead, and 42-47, reserved, are 0), so it
+    runs. Documents why the test above writes
     the 40-byte frame through a raw socket."""
     dut.send(ID_STATE_FD, state_fd(4, cmd=1)[:40])
     (seq, _, fault, _), _ = dut.torque(4)
@@ -212,7 +214,7 @@ def test_state_fd_discards_half_assembled_classic_step(dut):
 def test_classic_step_still_works_on_the_fd_socket(dut, claw):
     from test_firmware_proto import step_records
 
-    names = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")
+    names = ("x", "xdot", "theta", "thetadot", "x_d", "xdot_d", "xddot_d", "phi", "phi_ahead")
     for can_id, data in step_records(7, STATE, cmd=1):
         dut.send(can_id, data, fd=False)
     (seq, flags, fault, tau), _ = dut.torque(7)

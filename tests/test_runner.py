@@ -123,8 +123,8 @@ def test_correct_device_passes_and_says_cffi_was_not_checked(tmp_path, capsys):
     assert "cffi law: NOT CHECKED" in cap.out
     assert rep["latency_ms"]["p50"] is not None
     lines = (tmp_path / "t.log").read_text().splitlines()
-    assert len(lines) == 40 * 6 and lines[4].split()[2].startswith("124#")
-    commit = bytes.fromhex(lines[4].split()[2][4:])
+    assert len(lines) == 40 * 7 and lines[5].split()[2].startswith("124#")
+    commit = bytes.fromhex(lines[5].split()[2][4:])
     assert commit[1] == 0x50 and commit[2:5] == b"\x01\x00\x01"   # E2E counter 0, nibble 5; seq 1, cmd 1
 
 
