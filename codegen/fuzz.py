@@ -131,14 +131,14 @@ def seed(target: str, corpus: Path) -> int:
         seeds = [b"\x00" + wire, b"\x01" + wire, b"\x10" + wire[: len(wire) // 2] + b"\x00\x00" + wire,
                  b"\x3f" + framing.encode_packet(steps[0][1]) + b"\x13\x37\x00" + framing.encode_packet(steps[1][1])]
     elif target == "app":
-        ids = [codec.ids[n] for n in ("STATE_X", "STATE_TH", "REF_X", "REF_A", "COMMIT", "STATE_FD")]
+        ids = [codec.ids[n] for n in ("STATE_X", "STATE_TH", "REF_X", "REF_A", "REF_P", "COMMIT")]
         ops = bytearray()
         for _, frames, fd in steps:
             for can_id, data in frames:
                 ops += bytes([ids.index(can_id)]) + data
             ops += b"\xc0"                    # one tick
         for _, _, fd in steps[:2]:
-            ops += bytes([5]) + fd[0][1] + b"\xd3"   # STATE_FD, 20 ticks
+            ops += bytes([6, 0]) + fd[0][1] + b"\xd3"   # STATE_FD (group 6, selector 0), 20 ticks
         seeds = [bytes(ops), bytes(ops[: len(ops) // 2]) + b"\xff\xff" + bytes(ops), _compact_ops(codec)]
     elif target == "canframe":
         rec = bytearray()
@@ -151,7 +151,7 @@ def seed(target: str, corpus: Path) -> int:
     elif target == "law":
         for raw, _, _ in steps:
             seeds.append(b"".join(int(raw[k]).to_bytes(4, "little", signed=True) for k in LAW_INPUTS) + b"\x00")
-        seeds.append(b"\x00" * 32 + b"\xff")
+        seeds.append(b"\x00" * (4 * len(LAW_INPUTS)) + b"\xff")
     else:
         raise UserError(f"unknown fuzz target {target!r} (known: {', '.join(TARGETS)})")
     for i, s in enumerate(seeds):
@@ -165,10 +165,10 @@ def seed(target: str, corpus: Path) -> int:
 
 def _compact_ops(codec) -> bytes:
     """The app target's op stream of a compact run (hil/compact.py Sender): op 6, then the
-    message selector (0 SENSE, 1 REF_TRAJ, 2 REF_SLOPE, 3 CONTROL), then its bytes."""
+    message selector (1 SENSE, 2 REF_TRAJ, 3 REF_SLOPE, 4 CONTROL), then its bytes."""
     from hil.compact import Sender
 
-    sel = {codec.ids[n]: i for i, n in enumerate(("SENSE", "REF_TRAJ", "REF_SLOPE", "CONTROL"))}
+    sel = {codec.ids[n]: i + 1 for i, n in enumerate(("SENSE", "REF_TRAJ", "REF_SLOPE", "CONTROL"))}
     sender = Sender(codec, 1000)
     ops = bytearray()
     for k in range(40):

@@ -86,17 +86,14 @@ def run_variant(scenario: str, config: str | None, variant: Variant, law: str = 
 def run_on(sc, variant: Variant, law: str = "float") -> dict:
     """run_variant on a loaded scenario (its configuration may be built in memory: host.tune)."""
     from host import metrics
-    from host.controller import StatefulLaw, make_controller
+    from host.controller import make_controller
     from host.sim import ClosedLoop, PlantLeftDomain, run_loop
 
     plant = dataclasses.replace(sc.config.plant, **{p: getattr(sc.config.plant, p) * f for p, f in variant.scale})
     loop = ClosedLoop(sc, plant=plant, friction=variant.friction)
     if law == "float":
         fn = make_controller(sc.config).scalar
-        if isinstance(fn, StatefulLaw):
-            torque = lambda o: fn(*o.law_inputs(), o.phi_ahead)  # noqa: E731
-        else:
-            torque = lambda o: fn(*o.law_inputs())  # noqa: E731
+        torque = lambda o: fn(*o.law_inputs())  # noqa: E731
     else:
         from codegen import claw
 

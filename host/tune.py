@@ -172,7 +172,7 @@ ABLATION = [   # (label, config file, overrides on it)
     ("... + boundary 3 (the design before the tilt observer)", "robust-preview", {"law": NO_TILT | {"boundary": 3.0}}),
     ("... + tilt observer (boundary 3)", "robust-preview", {"law": {"boundary": 3.0}}),
     ("... + boundary 3.6 = robust-preview.toml", "robust-preview", {}),
-    ("robust.toml (no preview: what the C law carries)", "robust", {}),
+    ("robust.toml (no preview)", "robust", {}),
     ("robust-preview without the tilt observer", "robust-preview", {"law": NO_TILT}),
     ("robust-preview without the observers", "robust-preview", {"law": NO_TILT | {"observer_gain": 0.0}}),
     ("robust-preview without the boundary layer", "robust-preview", {"law": {"boundary": 1.0}}),

@@ -29,9 +29,9 @@ SCRIPT = textwrap.dedent("""
     raw = law.quantize(states(cfg, "random", 20000, seed=1))
     law.step_batch(raw)
     law.step_batch(law.quantize(states(cfg, "random", 20000, seed=2) * 1.5))
-    law.step_batch(rng.integers(-2**31, 2**31, size=(20000, 8)).astype(np.int32))
+    law.step_batch(rng.integers(-2**31, 2**31, size=(20000, 9)).astype(np.int32))
     edge = np.array([-2**31, -2**31 + 1, -1, 0, 1, 2**31 - 1], dtype=np.int64)
-    law.step_batch(rng.choice(edge, size=(20000, 8)).astype(np.int32))
+    law.step_batch(rng.choice(edge, size=(20000, 9)).astype(np.int32))
     if law.stateful:
         law.step_batch(raw, rng.random(20000) < 0.01)
     for p in law.manifest["probes"]:
@@ -62,7 +62,7 @@ STATEFUL_SCRIPT = textwrap.dedent("""
     law = Law(build(law_dir, sanitize=True), Path(law_dir))
     cfg = load_config(cfg_path)
     tr = simulate(load_scenario("robust-stabilize", config=cfg))
-    cols = [tr[c] for c in ("x", "xdot", "theta_meas", "thetadot", "x_d", "xdot_d", "xddot_d", "phi")]
+    cols = [tr[c] for c in ("x", "xdot", "theta_meas", "thetadot", "x_d", "xdot_d", "xddot_d", "phi", "phi")]  # no preview: phi_ahead = phi
     raw = law.quantize(np.stack(cols, 1))
     tau, _flags, z, valid = law.step_batch(raw, state=True)
     ref = make_controller(cfg).scalar

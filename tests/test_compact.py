@@ -20,9 +20,9 @@ from hil.codec import Codec
 
 FW_APP = Path(__file__).resolve().parents[1] / "firmware" / "app"
 PAPER_Q = {"x": 20, "xdot": 27, "theta": 29, "thetadot": 26, "x_d": 20, "xdot_d": 27, "xddot_d": 27,
-           "phi": 31, "tau": 26}
+           "phi": 31, "phi_ahead": 31, "tau": 26}
 ODD_Q = {"x": 22, "xdot": 24, "theta": 20, "thetadot": 21, "x_d": 23, "xdot_d": 19, "xddot_d": 30,
-         "phi": 16, "tau": 12}
+         "phi": 16, "phi_ahead": 17, "tau": 12}
 
 C_MAIN = r"""
 #include <stdio.h>
@@ -378,8 +378,8 @@ def test_compact_closed_loop_within_1mm_1mrad_of_float(name):
 
 
 @pytest.mark.parametrize("argv,message", [
-    (["--profile", "full"], "the full profile needs 162.0 % of the bus worst case (6 frames per step"),
-    (["--profile", "full", "--bitrate", "250000"], "the full profile needs 324.0 % of the bus"),
+    (["--profile", "full"], "the full profile needs 189.0 % of the bus worst case (7 frames per step"),
+    (["--profile", "full", "--bitrate", "250000"], "the full profile needs 378.0 % of the bus"),
     (["--profile", "compact", "--bitrate", "125000"], "the compact profile needs 192.0 % of the bus"),
     (["--profile", "compact", "--fd"], "--profile compact is a classic CAN profile: drop --fd"),
 ])

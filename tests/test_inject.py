@@ -55,8 +55,10 @@ def test_acceptance_command_passes_with_every_fault_caught_and_reported(tmp_path
 
 def test_every_class_against_the_firmware(tmp_path, law_dir):
     js = tmp_path / "r.json"
+    # the seed: one whose rate faults leave the one-shot items (envelope, nonfinite, kill) unblocked;
+    # the draws depend on the frames per step (seed 7 until REF_P made it six: nonfinite blocked)
     r, rep = hil_run("paper-stabilize", "--dut", "host", "--law", str(law_dir), "--steps", "3000",
-                     "--inject", ALL, "--inject-seed", "7", json_path=js)
+                     "--inject", ALL, "--inject-seed", "1", json_path=js)
     assert r.returncode == 0, r.stdout + r.stderr
     cls = rep["injection"]["classes"]
     assert set(cls) == set(CLASSES)
@@ -200,7 +202,7 @@ def test_inject_over_vcan0(tmp_path, law_dir, link, spec):
     if not _has_vcan0():
         pytest.skip("no vcan0 here: run inside `python3 -m hil.uml -- pytest -m vcan` (./run test does)")
     js = tmp_path / "r.json"
-    # --inject runs the full-precision profile: 162 % of 500 kbit/s, so a 1 Mbit/s bus (81 %)
+    # --inject runs the full-precision profile: 189 % of 500 kbit/s, so a 1 Mbit/s bus (94 %)
     r, rep = hil_run("paper-stabilize", "--dut", "host", "--link", link, "--law", str(law_dir), "--steps", "2000",
                      "--bitrate", "1000000", "--inject", spec, json_path=js)
     assert r.returncode == 0, r.stdout + r.stderr

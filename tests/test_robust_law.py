@@ -92,7 +92,7 @@ def _constant_disturbance_run(cfg, d):
                              disturbances=(type(sc.disturbances[0])(0.0, 100.0, d),), duration=3.0)
     law = make_law(cfg)
     loop = ClosedLoop(sc)
-    run_loop(loop, lambda o: law(*o.law_inputs(), o.phi_ahead))
+    run_loop(loop, lambda o: law(*o.law_inputs()))
     return law.z + law.L * loop.state[1]            # d_hat of the step after the last
 
 
@@ -109,7 +109,7 @@ def _tilt_run(cfg, d, plant=None, duration=3.0):
                              disturbances=(type(sc.disturbances[0])(0.0, 100.0, d),), duration=duration)
     law = make_law(cfg)
     loop = ClosedLoop(sc, plant=plant)
-    run_loop(loop, lambda o: law(*o.law_inputs(), o.phi_ahead))
+    run_loop(loop, lambda o: law(*o.law_inputs()))
     xd, thd = loop.state[1], loop.state[3]
     return law.z + law.L * xd, law.z2 - law.L2 * thd
 

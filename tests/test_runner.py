@@ -100,7 +100,7 @@ def run_cli(tmp_path, mode, *extra, steps=40):
     dev.start()
     out = tmp_path / f"{mode}.json"
     try:
-        # the fake device speaks the full-precision profile: 81 % of a 1 Mbit/s bus (162 % of
+        # the fake device speaks the full-precision profile: 94 % of a 1 Mbit/s bus (189 % of
         # 500 kbit/s would be refused)
         rc = cmd_run.main([SCENARIO, "--dut", "board", "--link", f"virtual:{ch}", "--steps", str(steps),
                            "--deadline-ms", "60", "--timeout-ms", "400", "--json", str(out),
@@ -114,10 +114,10 @@ def run_cli(tmp_path, mode, *extra, steps=40):
 def test_correct_device_passes_and_says_cffi_was_not_checked(tmp_path, capsys):
     rc, rep = run_cli(tmp_path, "ok", "--log", str(tmp_path / "t.log"))
     assert rep["engine"] == "python"          # a virtual bus has no file descriptor
-    assert rep["bus"]["kind"] == "can" and rep["bus"]["frame_bytes"] == [8] * 6
-    assert rep["bus"]["load_worst_pct"] == 81.0    # the full-precision classic profile at 1 Mbit/s
+    assert rep["bus"]["kind"] == "can" and rep["bus"]["frame_bytes"] == [8] * 7
+    assert rep["bus"]["load_worst_pct"] == 94.5    # the full-precision classic profile (7 frames) at 1 Mbit/s
     cap = capsys.readouterr()
-    assert "81.0 % of 1000 kbit/s" in cap.out and "warning" not in cap.err
+    assert "94.5 % of 1000 kbit/s" in cap.out and "warning" not in cap.err
     assert rc == 0, rep["failures"]
     assert rep["pass"] and rep["steps"] == 40 and rep["replies"] == 40
     assert rep["reference_check"]["max_abs_err"] <= 2.0 ** -rep["qformats"]["tau"]
@@ -125,8 +125,8 @@ def test_correct_device_passes_and_says_cffi_was_not_checked(tmp_path, capsys):
     assert "cffi law: NOT CHECKED" in cap.out
     assert rep["latency_ms"]["p50"] is not None
     lines = (tmp_path / "t.log").read_text().splitlines()
-    assert len(lines) == 40 * 6 and lines[4].split()[2].startswith("124#")
-    commit = bytes.fromhex(lines[4].split()[2][4:])
+    assert len(lines) == 40 * 7 and lines[5].split()[2].startswith("124#")
+    commit = bytes.fromhex(lines[5].split()[2][4:])
     assert commit[1] == 0x50 and commit[2:5] == b"\x01\x00\x01"   # E2E counter 0, nibble 5; seq 1, cmd 1
 
 

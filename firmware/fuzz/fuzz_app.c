@@ -3,8 +3,8 @@
  * Ids are drawn mostly from the protocol's own so that valid steps happen often; with op bit 3
  * on a right-length COMMIT / STATE_FD gets a valid E2E header (the counter is the fuzzer's) and
  * COMMIT.parts_crc over the last parts delivered, so authentic steps are reached too. Id 6 is
- * the compact profile: the next byte picks SENSE, REF_TRAJ, REF_SLOPE or CONTROL (protected
- * alike when op bit 3 is on). */
+ * a group: the next byte picks STATE_FD (0) or the compact profile's SENSE (1), REF_TRAJ (2),
+ * REF_SLOPE (3), CONTROL (4) (protected alike when op bit 3 is on). */
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -16,9 +16,10 @@
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
     static const uint32_t ids[8] = {UPRISE_ID_STATE_X, UPRISE_ID_STATE_TH, UPRISE_ID_REF_X, UPRISE_ID_REF_A,
-                                    UPRISE_ID_COMMIT, UPRISE_ID_STATE_FD, 1u, 0u};
-    static const uint32_t compact_ids[4] = {UPRISE_ID_SENSE, UPRISE_ID_REF_TRAJ, UPRISE_ID_REF_SLOPE,
-                                            UPRISE_ID_CONTROL};
+                                    UPRISE_ID_REF_P, UPRISE_ID_COMMIT, 1u, 0u};
+    static const uint32_t group_ids[8] = {UPRISE_ID_STATE_FD, UPRISE_ID_SENSE, UPRISE_ID_REF_TRAJ,
+                                          UPRISE_ID_REF_SLOPE, UPRISE_ID_CONTROL, UPRISE_ID_STATE_FD,
+                                          UPRISE_ID_SENSE, UPRISE_ID_SENSE};
     size_t i = 0;
     uint8_t parts[UPRISE_E2E_PARTS_LEN];
     memset(parts, 0, sizeof parts);
@@ -34,9 +35,9 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
             if (i + 2 > size) break;
             id = (uint32_t)(data[i] | (data[i + 1] << 8)) & 0x7FFu;
             i += 2;
-        } else if (id == 1u) {                /* the compact profile */
+        } else if (id == 1u) {                /* STATE_FD or the compact profile */
             if (i >= size) break;
-            id = compact_ids[data[i++] & 3u];
+            id = group_ids[data[i++] & 7u];
         }
         uint8_t len;
         int protect = 0;
@@ -54,6 +55,11 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         i += take;
         if (id >= UPRISE_ID_STATE_X && id <= UPRISE_ID_REF_A && len == 8u) {
             memcpy(&parts[8u * (id - UPRISE_ID_STATE_X)], buf, 8u);
+        } else if (id == UPRISE_ID_REF_P && len == 8u) {
+            if (protect) {
+                memset(&buf[4], 0, 4u);        /* reserved bytes: 0, as an authentic sender writes them */
+            }
+            memcpy(&parts[32], buf, 4u);
         }
         if (protect && id == UPRISE_ID_COMMIT) {
             uint16_t c = uprise_parts_crc(parts);
