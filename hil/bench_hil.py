@@ -73,7 +73,7 @@ def table(channel: str = "vcan0", steps: int = 5000, pings: int = 5000) -> list[
         law_dir = generate(load_scenario("paper-stabilize").config, Path(tmp) / "law")
         for fd, prof, what in [
                 (False, "compact", "closed loop, host-port firmware, classic CAN compact (1 SENSE out, 1 TORQUE_C back)"),
-                (False, "full", "closed loop, host-port firmware, classic CAN full precision (5 frames out, 1 back)"),
+                (False, "full", "closed loop, host-port firmware, classic CAN full precision (6 frames out, 1 back)"),
                 (True, "full", "closed loop, host-port firmware, CAN FD (1 STATE_FD out, 1 TORQUE back)")]:
             rep = bench_host(f"socketcan:{channel}", steps=steps, fd=fd, law_dir=law_dir, profile=prof)
             lat = rep["latency_ms"]
