@@ -280,8 +280,9 @@ def patched_build(law_dir, tmp_path, monkeypatch, board, old, new):
 
 def test_filter_bank_in_mask_mode_breaks_the_run(law_dir, tmp_path, monkeypatch):
     """bxcan.c sets its banks to identifier-list mode; in mask mode each pair of ids becomes an
-    id and a mask: bank 1's second filter is id 0x141 with mask 0x142, and no filter passes
-    REF_SLOPE (0x142): no set-point ever arrives, every compact step is INCOMPLETE."""
+    id and a mask (bank 1: id 0x125 mask 0x124, id 0x140 mask 0x141; bank 2: 0x142 / 0x143, ...),
+    and no filter passes REF_TRAJ (0x141): no set-point ever arrives, every compact step is
+    INCOMPLETE."""
     elf = patched_build(law_dir, tmp_path, monkeypatch, "f103", "CAN_FM1R |= RX_BANK_MASK;", "CAN_FM1R &= ~RX_BANK_MASK;")
     rep, prof, _, _ = closed_loop(elf, "f103", f"virtual:emu-{uuid.uuid4().hex[:8]}", law_dir, steps=30,
                                   profile="compact")

@@ -269,6 +269,37 @@ static void put_record(uint8_t *payload, size_t *off, uint32_t id, const uint8_t
     *off += len;
 }
 
+/* One step's classic frames: logged, then one write each on CAN or one packet on serial. */
+static int send_frames(eng_run_t *r, const uint32_t *ids, uint8_t (*d)[UPRISE_FRAME_LEN], const uint8_t *lens,
+                       int n, double t)
+{
+    for (int i = 0; i < n; i++) {
+        log_frame(r, ids[i], d[i], lens[i], 0, t);
+    }
+    r->tx_frames += n;
+    if (r->link == ENG_LINK_CAN) {
+        for (int i = 0; i < n; i++) {
+            struct can_frame f;
+            memset(&f, 0, sizeof f);
+            f.can_id = ids[i];
+            f.can_dlc = lens[i];
+            memcpy(f.data, d[i], lens[i]);
+            if (write_all(r, &f, CAN_MTU) != 0) {
+                return -1;
+            }
+        }
+        return 0;
+    }
+    uint8_t payload[SERLINK_MAX_PAYLOAD];
+    uint8_t wire[SERLINK_MAX_WIRE];
+    size_t off = 0u;
+    for (int i = 0; i < n; i++) {
+        put_record(payload, &off, ids[i], d[i], lens[i]);
+    }
+    size_t w = serlink_encode(payload, off, wire, sizeof wire);
+    return write_all(r, wire, w);
+}
+
 /* The step's request, in hil.codec.Codec.request_frames order. */
 static int send_step(eng_run_t *r, const int32_t *raw, uint16_t seq, uint8_t cmd)
 {
@@ -304,31 +335,9 @@ static int send_step(eng_run_t *r, const int32_t *raw, uint16_t seq, uint8_t cmd
     g_ctr_commit = (uint8_t)((g_ctr_commit + 1u) % UPRISE_E2E_P11_COUNTER_MOD);
     uprise_e2e_protect_commit(d[5], g_ctr_commit);
     g_expect_ctr = g_reply_seq = g_ctr_commit;
-    for (int i = 0; i < MAX_REQ; i++) {
-        log_frame(r, ids[i], d[i], UPRISE_FRAME_LEN, 0, t);
-    }
-    r->tx_frames += MAX_REQ;
-    if (r->link == ENG_LINK_CAN) {
-        for (int i = 0; i < MAX_REQ; i++) {
-            struct can_frame f;
-            memset(&f, 0, sizeof f);
-            f.can_id = ids[i];
-            f.can_dlc = UPRISE_FRAME_LEN;
-            memcpy(f.data, d[i], UPRISE_FRAME_LEN);
-            if (write_all(r, &f, CAN_MTU) != 0) {
-                return -1;
-            }
-        }
-        return 0;
-    }
-    uint8_t payload[SERLINK_MAX_PAYLOAD];
-    uint8_t wire[SERLINK_MAX_WIRE];
-    size_t off = 0u;
-    for (int i = 0; i < MAX_REQ; i++) { /* 6 x 11 bytes: one packet (the Python link packs alike) */
-        put_record(payload, &off, ids[i], d[i], UPRISE_FRAME_LEN);
-    }
-    size_t n = serlink_encode(payload, off, wire, sizeof wire);
-    return write_all(r, wire, n);
+    static const uint8_t lens[MAX_REQ] = {UPRISE_FRAME_LEN, UPRISE_FRAME_LEN, UPRISE_FRAME_LEN,
+                                          UPRISE_FRAME_LEN, UPRISE_FRAME_LEN, UPRISE_FRAME_LEN};
+    return send_frames(r, ids, d, lens, MAX_REQ, t); /* 6 x 11 bytes: one serial packet */
 }
 
 static int16_t sat16q(double v, int q)
@@ -419,31 +428,7 @@ static int send_compact(eng_run_t *r, const double *in, int32_t *raw, int64_t k)
     g_age_traj++;
     g_age_slope++;
     g_expect_ctr = g_reply_seq = c;
-    for (int i = 0; i < n; i++) {
-        log_frame(r, ids[i], d[i], lens[i], 0, t);
-    }
-    r->tx_frames += n;
-    if (r->link == ENG_LINK_CAN) {
-        for (int i = 0; i < n; i++) {
-            struct can_frame f;
-            memset(&f, 0, sizeof f);
-            f.can_id = ids[i];
-            f.can_dlc = lens[i];
-            memcpy(f.data, d[i], lens[i]);
-            if (write_all(r, &f, CAN_MTU) != 0) {
-                return -1;
-            }
-        }
-        return 0;
-    }
-    uint8_t payload[SERLINK_MAX_PAYLOAD];
-    uint8_t wire[SERLINK_MAX_WIRE];
-    size_t off = 0u;
-    for (int i = 0; i < n; i++) { /* at most 3 + 3 x 11 + 11 bytes: one packet */
-        put_record(payload, &off, ids[i], d[i], lens[i]);
-    }
-    size_t w = serlink_encode(payload, off, wire, sizeof wire);
-    return write_all(r, wire, w);
+    return send_frames(r, ids, d, lens, n, t); /* at most 6 + 3 x 11 bytes: one serial packet */
 }
 
 /* Read what is there without blocking; -1 when the link is gone. */
